@@ -1,0 +1,17 @@
+# Source me (bash): `source ./env.sh` gives a shell where the nodes and interfaces work.
+# Activates .venv (ROS 2 Jazzy from PyPI) and overlays the colcon install/ tree.
+_mn_root="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+if [ ! -f "$_mn_root/install/local_setup.bash" ]; then
+  echo "env.sh: run tools/setup.sh first (no install/ tree yet)" >&2
+  return 1 2>/dev/null || exit 1
+fi
+# shellcheck disable=SC1091
+source "$_mn_root/.venv/bin/activate"
+# The wheels' ament index lives in the venv; the overlay's packages come after it.
+export AMENT_PREFIX_PATH="$_mn_root/.venv${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
+# shellcheck disable=SC1091
+source "$_mn_root/install/local_setup.bash"
+# Stay on this machine unless the user opts in to a multi-machine setup (docs/ARCHITECTURE.md).
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+export MUSCLE_NAF_ROOT="$_mn_root"
+unset _mn_root

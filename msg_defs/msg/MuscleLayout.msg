@@ -1,0 +1,26 @@
+# Description of a simulated muscle layout; published once with transient-local QoS.
+# header.frame_id: "world".
+std_msgs/Header header
+# Environment / layout name (lowercase), e.g. "point2d_6".
+string env_name
+# Spatial dimension of the task: 2 (point moves in the x-z plane, y = 0) or 3.
+uint8 dimension
+# Lowercase muscle names, in the order used by every excitation / force array.
+string[] muscle_names
+# Fixed anchor of each muscle in frame world (m), same order as muscle_names.
+geometry_msgs/Point[] anchors
+# Muscle model of each muscle: "linear_axial" or "thelen2003".
+string[] muscle_models
+# Maximum isometric force of each muscle (N).
+float32[] max_force
+# Success threshold on |point_mass - target| (m).
+float32 success_threshold
+# Point-mass mass (kg).
+float32 mass
+# Control period: simulated time advanced per control step (s).
+float32 control_period
+# Maximum control steps per episode.
+uint32 max_episode_steps
+# Axis-aligned bounds of the reachable motion domain in frame world (m).
+geometry_msgs/Point domain_min
+geometry_msgs/Point domain_max

@@ -1,0 +1,24 @@
+# Outcome of one control step (step 0: the state at the start of an episode).
+# header.frame_id: "world"; header.stamp: simulation time of the state described.
+std_msgs/Header header
+# Episode index, counted from 0 by the simulator.
+uint32 episode
+# Step index within the episode: 0 at the start, then 1, 2, ... after each control step.
+uint32 step
+# Target position in frame world (m).
+geometry_msgs/Point target
+# Point-mass position in frame world (m), after this step.
+geometry_msgs/Point point_mass
+# Euclidean distance |point_mass - target| (m).
+float32 distance
+# Reward of this step (dimensionless); 0 at step 0.
+float32 reward
+# True when the target was reached (distance <= success_threshold): the episode ended.
+bool terminal
+# True when the episode hit its step limit without success (not a terminal state).
+bool truncated
+# Muscle excitations (dimensionless, [0, 1]) that produced this step, in layout order;
+# empty at step 0.
+float32[] excitation
+# Muscle tensions (N, >= 0 pulls P towards the anchor) after this step, in layout order.
+float32[] muscle_force

@@ -1,0 +1,1 @@
+"""naf_agent_node package."""

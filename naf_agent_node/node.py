@@ -1,0 +1,7 @@
+import sys
+
+from muscle_naf.placeholder import not_implemented
+
+
+def main(args=None):
+    sys.exit(not_implemented('naf_agent_node'))

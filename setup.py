@@ -1,0 +1,35 @@
+"""ament_python package muscle_naf: the simulation node, the NAF agent node and their tools."""
+from glob import glob
+
+from setuptools import setup
+
+PACKAGE = 'muscle_naf'
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=['muscle_sim_node', 'naf_agent_node', 'muscle_naf'],
+    data_files=[
+        # The ament index marker is how ros2 run / get_package_prefix find the package.
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
+        ('share/' + PACKAGE, ['package.xml']),
+        ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
+        ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='muscle_naf developers',
+    maintainer_email='muscle-naf@example.com',
+    description='NAF reinforcement learning of muscle excitations, as ROS 2 nodes.',
+    license='Apache-2.0',
+    # setuptools >= 72 ignores tests_require; colcon reads this extra instead.
+    extras_require={'test': ['pytest']},
+    entry_points={
+        'console_scripts': [
+            'muscle_sim_node = muscle_sim_node.node:main',
+            'naf_agent_node = naf_agent_node.node:main',
+            'episode_recorder = muscle_naf.recorder:main',
+            'muscle_naf_bringup = muscle_naf.bringup:main',
+        ],
+    },
+)
