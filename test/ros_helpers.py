@@ -4,38 +4,15 @@ Each test process holds its own ROS_DOMAIN_ID (an exclusive flock on a file per 
 so parallel test runs on one machine never see each other's traffic, and discovery stays
 on loopback (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST).
 """
-import fcntl
 import os
 import pathlib
 import subprocess
 import sys
 import time
 
+from muscle_naf.isolation import claim_domain_id  # noqa: F401  (re-exported)
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-_LOCK_DIR = pathlib.Path('/tmp/muscle_naf_ros_domains')
-_held_lock = None  # keeps the flock for the life of this process
-
-
-def claim_domain_id() -> int:
-    """Claim a ROS_DOMAIN_ID no other process on this machine holds; idempotent per process."""
-    global _held_lock
-    if _held_lock is not None:
-        return int(os.environ['ROS_DOMAIN_ID'])
-    _LOCK_DIR.mkdir(exist_ok=True)
-    start = os.getpid() % 100
-    for i in range(101):
-        domain = 1 + (start + i) % 101  # 1..101: the range safe for every RMW on Linux
-        handle = open(_LOCK_DIR / f'{domain}.lock', 'w')
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            handle.close()
-            continue
-        _held_lock = handle
-        os.environ['ROS_DOMAIN_ID'] = str(domain)
-        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-        return domain
-    raise RuntimeError('no free ROS_DOMAIN_ID in 1..101')
 
 
 def ros_env(**extra) -> dict:

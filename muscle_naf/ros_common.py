@@ -1,0 +1,91 @@
+"""Small pieces shared by the nodes: QoS profiles, parameter declaration, conversions.
+
+ROS-specific on purpose (the cores stay rclpy-free); one place for each convention.
+"""
+from __future__ import annotations
+
+import math
+import signal
+from typing import Any, Sequence
+
+import numpy as np
+from geometry_msgs.msg import Point
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType)
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+FRAME_ID = 'world'
+
+# Lock-step traffic: reliable and deep enough that a burst (terminal + next step 0) never drops.
+STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                        reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+# Latched: late joiners (an agent, a recorder, RViz) still get the layout.
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Poses and markers are for looking at: the newest one is all that matters.
+VIEW_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+_TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+          float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+
+
+def declare(node, name: str, default: Any, description: str, *, low=None, high=None,
+            choices: Sequence[str] | None = None, read_only: bool = True, array_of=None):
+    """Declare a typed, described parameter (with a range where it has one); return its value."""
+    if array_of is not None:
+        ptype = {str: ParameterType.PARAMETER_STRING_ARRAY,
+                 float: ParameterType.PARAMETER_DOUBLE_ARRAY,
+                 int: ParameterType.PARAMETER_INTEGER_ARRAY}[array_of]
+    else:
+        ptype = _TYPES[type(default)]
+    text = description + (f" One of: {', '.join(choices)}." if choices else '')
+    desc = ParameterDescriptor(name=name, type=ptype, description=text, read_only=read_only)
+    if low is not None and isinstance(default, float):
+        desc.floating_point_range = [FloatingPointRange(from_value=float(low), to_value=float(high))]
+    elif low is not None and isinstance(default, int):
+        desc.integer_range = [IntegerRange(from_value=int(low), to_value=int(high), step=1)]
+    value = node.declare_parameter(name, default, desc).value
+    if choices is not None and value not in choices:
+        raise ValueError(f"parameter '{name}' is '{value}'; expected one of {list(choices)}")
+    return value
+
+
+def to_point(xyz) -> Point:
+    return Point(x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2]))
+
+
+def from_point(p: Point) -> np.ndarray:
+    return np.array([p.x, p.y, p.z], dtype=np.float64)
+
+
+def is_finite_point(p: Point) -> bool:
+    return all(math.isfinite(v) for v in (p.x, p.y, p.z))
+
+
+def sigterm_as_keyboard_interrupt():
+    """Make SIGTERM end the node like Ctrl-C does, so its shutdown path (checkpoint, bag
+    close) also runs under `kill`, systemd or a supervisor."""
+    def _raise(signum, frame):
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, _raise)
+
+
+class ThrottledCounter:
+    """Counts bad inputs per kind; logs the first one of each kind and then at most once per
+    `period` seconds, so a flood of garbage never floods the log."""
+
+    def __init__(self, logger, clock, period: float = 5.0):
+        self.counts: dict[str, int] = {}
+        self._logger, self._clock, self._period = logger, clock, period
+        self._last_log: dict[str, float] = {}
+
+    def add(self, kind: str, detail: str):
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+        now = self._clock.now().nanoseconds * 1e-9
+        if now - self._last_log.get(kind, -math.inf) >= self._period:
+            self._last_log[kind] = now
+            self._logger.warning(f'{kind} (#{self.counts[kind]}): {detail}')
