@@ -30,7 +30,7 @@ setup(
             'muscle_sim_node = muscle_sim_node.node:main',
             'naf_agent_node = naf_agent_node.node:main',
             'episode_recorder = muscle_naf.recorder:main',
-            'muscle_naf_bringup = muscle_naf.bringup:main',
+            'muscle_naf_bringup = muscle_naf.bringup:entry',
         ],
     },
 )

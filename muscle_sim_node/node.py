@@ -1,7 +1,282 @@
-import sys
+"""muscle_sim_node: ROS 2 adapter around the ROS-free simulation core (task.MuscleTask).
 
-from muscle_naf.placeholder import not_implemented
+Lock-step mode (training, reproducible): StepFeedback(episode e, step k) is answered by a
+MuscleExcitation tagged (e, k), which advances exactly one control period and yields
+StepFeedback(e, k + 1). Realtime mode: a timer steps at the control rate with the latest
+excitation (zero-order hold). See docs/ARCHITECTURE.md for the topics.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import ColorRGBA, Float64MultiArray
+from visualization_msgs.msg import Marker, MarkerArray
+
+from muscle_naf.ros_common import (FRAME_ID, LATCHED_QOS, STREAM_QOS, VIEW_QOS,
+                                   ThrottledCounter, declare, from_point, is_finite_point,
+                                   sigterm_as_keyboard_interrupt, to_point)
+from muscle_naf_msgs.msg import MuscleExcitation, MuscleLayout, StepFeedback
+from muscle_naf_msgs.srv import ResetEpisode
+from muscle_sim_node.layout import LayoutError, load_layout
+from muscle_sim_node.muscles import ExcitationError, validate_excitation
+from muscle_sim_node.task import MuscleTask
+
+
+class MuscleSimNode(Node):
+
+    def __init__(self):
+        super().__init__('muscle_sim_node')
+        env = declare(self, 'env', 'point2d_6',
+                      'Layout: an environment id (config/layouts/<id>.yaml) or a layout YAML path.')
+        seed = declare(self, 'seed', -1, 'Random seed of target sampling; -1 draws one.',
+                       low=-1, high=2**31 - 1)
+        period = declare(self, 'control_period', 0.0,
+                         'Simulated time per control step (s); 0 keeps the layout value.',
+                         low=0.0, high=10.0)
+        max_steps = declare(self, 'max_episode_steps', 0,
+                            'Control steps before an episode is truncated; 0 keeps the layout value.',
+                            low=0, high=10**6)
+        threshold = declare(self, 'success_threshold', 0.0,
+                            'Success distance d_thres (m); 0 keeps the layout value.',
+                            low=0.0, high=1.0)
+        reset_mode = declare(self, 'reset_point_mass', 'layout',
+                             'Whether the point mass returns to rest at a new episode.',
+                             choices=['layout', 'true', 'false'])
+        self.mode = declare(self, 'mode', 'lockstep',
+                            'lockstep: one step per tagged excitation; realtime: timer at the control rate.',
+                            choices=['lockstep', 'realtime'])
+        self.feedback_timeout = declare(
+            self, 'feedback_timeout', 1.0,
+            'Lock-step: wall time (s) without a valid excitation before the last feedback is '
+            'republished, so one lost message never deadlocks the loop.', low=0.01, high=3600.0)
+        self.realtime_factor = declare(self, 'realtime_factor', 1.0,
+                                       'Realtime mode: simulated seconds per wall second.',
+                                       low=0.001, high=1000.0)
+        self.visualization_period = declare(
+            self, 'visualization_period', 0.1,
+            'Minimum wall time (s) between muscle_markers / pose messages; 0 publishes every step.',
+            low=0.0, high=60.0)
+
+        overrides = {}
+        if period > 0:
+            overrides['control_period'] = period
+        if max_steps > 0:
+            overrides['max_episode_steps'] = max_steps
+        if threshold > 0:
+            overrides['success_threshold'] = threshold
+        if reset_mode != 'layout':
+            overrides['reset_point_mass'] = reset_mode == 'true'
+        self.layout = load_layout(env, **overrides)
+        self.task = MuscleTask(self.layout, seed=None if seed < 0 else seed)
+        self.bad_input = ThrottledCounter(self.get_logger(), self.get_clock())
+
+        self.pub_feedback = self.create_publisher(StepFeedback, 'step_feedback', STREAM_QOS)
+        self.pub_layout = self.create_publisher(MuscleLayout, 'muscle_layout', LATCHED_QOS)
+        self.pub_target = self.create_publisher(PoseStamped, 'target_pose', VIEW_QOS)
+        self.pub_point = self.create_publisher(PoseStamped, 'point_mass_pose', VIEW_QOS)
+        self.pub_markers = self.create_publisher(MarkerArray, 'muscle_markers', VIEW_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, 'diagnostics', VIEW_QOS)
+        self.create_subscription(MuscleExcitation, 'excitation', self.on_excitation, STREAM_QOS)
+        self.create_subscription(Float64MultiArray, 'excitation_array', self.on_excitation_array,
+                                 STREAM_QOS)
+        self.create_service(ResetEpisode, 'reset_episode', self.on_reset_episode)
+
+        self.last_feedback: StepFeedback | None = None
+        self.last_progress = time.monotonic()
+        self.last_view = -float('inf')
+        self.held_excitation = np.zeros(self.task.num_muscles)
+        self.counts = {'steps': 0, 'episodes': 0, 'stale_or_duplicate': 0, 'republished': 0}
+
+        self.pub_layout.publish(self.layout_message())
+        if self.mode == 'lockstep':
+            self.create_timer(min(0.05, self.feedback_timeout / 2), self.check_timeout)
+        else:
+            self.create_timer(self.layout.control_period / self.realtime_factor, self.realtime_tick)
+        self.create_timer(1.0, self.publish_diagnostics)
+        self.start_episode(None)
+        self.get_logger().info(
+            f"env '{self.layout.name}': {self.task.num_muscles} muscles, {self.mode} mode, "
+            f'control period {self.layout.control_period} s, d_thres {self.layout.success_threshold} m')
+
+    # --- episode flow -------------------------------------------------------------------
+    def start_episode(self, target):
+        self.publish_result(self.task.reset(target))
+        self.counts['episodes'] += 1
+
+    def advance(self, excitation: np.ndarray):
+        result = self.task.step(excitation)
+        self.counts['steps'] += 1
+        self.publish_result(result)
+        if result.terminal or result.truncated:  # the next episode starts by itself
+            self.start_episode(None)
+
+    def publish_result(self, r):
+        msg = StepFeedback(episode=r.episode, step=r.step, target=to_point(r.target),
+                           point_mass=to_point(r.point_mass), distance=float(r.distance),
+                           reward=float(r.reward), terminal=bool(r.terminal),
+                           truncated=bool(r.truncated),
+                           excitation=np.asarray(r.excitation, np.float32).tolist(),
+                           muscle_force=np.asarray(r.muscle_force, np.float32).tolist())
+        msg.header.frame_id = FRAME_ID
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_feedback.publish(msg)
+        self.last_feedback = msg
+        self.last_progress = time.monotonic()
+        self.publish_view(r, msg.header.stamp)
+
+    # --- inputs ---------------------------------------------------------------------------
+    def checked(self, values, source: str):
+        try:
+            return validate_excitation(values, self.task.num_muscles)
+        except ExcitationError as err:
+            kind = 'rejected_wrong_length' if 'length' in str(err) else 'rejected_non_finite'
+            self.bad_input.add(kind, f'{source}: {err}')
+            return None
+
+    def count_clipped(self, raw, source):
+        raw = np.asarray(raw, dtype=np.float64)
+        if raw.size and (raw.min() < 0.0 or raw.max() > 1.0):
+            self.bad_input.add('clipped_out_of_range', f'{source}: values outside [0, 1] clipped')
+
+    def on_excitation(self, msg: MuscleExcitation):
+        excitation = self.checked(msg.excitation, 'excitation')
+        if excitation is None:
+            return
+        self.count_clipped(msg.excitation, 'excitation')
+        if self.mode == 'realtime':
+            self.held_excitation = excitation
+            return
+        if msg.episode != self.task.episode or msg.step != self.task.step_index:
+            self.counts['stale_or_duplicate'] += 1
+            return
+        self.advance(excitation)
+
+    def on_excitation_array(self, msg: Float64MultiArray):
+        # ros2_control forward-command convention: untagged, so in lock-step mode each
+        # message advances the current step.
+        excitation = self.checked(msg.data, 'excitation_array')
+        if excitation is None:
+            return
+        self.count_clipped(msg.data, 'excitation_array')
+        if self.mode == 'realtime':
+            self.held_excitation = excitation
+        else:
+            self.advance(excitation)
+
+    def on_reset_episode(self, request, response):
+        target = None
+        if request.use_target:
+            if not is_finite_point(request.target):
+                self.bad_input.add('rejected_reset_target', 'non-finite reset target')
+                response.success = False
+                response.message = 'target has a non-finite coordinate'
+                response.feedback = self.last_feedback or StepFeedback()
+                return response
+            target = from_point(request.target)
+        self.start_episode(target)
+        response.success = True
+        response.message = f'episode {self.task.episode} started'
+        response.feedback = self.last_feedback
+        return response
+
+    # --- timers ---------------------------------------------------------------------------
+    def check_timeout(self):
+        if self.last_feedback is not None and \
+                time.monotonic() - self.last_progress > self.feedback_timeout:
+            self.pub_feedback.publish(self.last_feedback)
+            self.counts['republished'] += 1
+            self.last_progress = time.monotonic()
+
+    def realtime_tick(self):
+        self.advance(self.held_excitation)
+
+    # --- outputs --------------------------------------------------------------------------
+    def layout_message(self) -> MuscleLayout:
+        lay = self.layout
+        msg = MuscleLayout(env_name=lay.name, dimension=lay.dimension,
+                           muscle_names=list(lay.muscle_names),
+                           anchors=[to_point(a) for a in lay.anchors],
+                           muscle_models=list(lay.muscle_models),
+                           max_force=[float(f) for f in lay.max_forces],
+                           success_threshold=float(lay.success_threshold), mass=float(lay.mass),
+                           control_period=float(lay.control_period),
+                           max_episode_steps=int(lay.max_episode_steps),
+                           domain_min=to_point(self.task.domain.bounds[0]),
+                           domain_max=to_point(self.task.domain.bounds[1]))
+        msg.header.frame_id = FRAME_ID
+        msg.header.stamp = self.get_clock().now().to_msg()
+        return msg
+
+    def publish_view(self, r, stamp):
+        now = time.monotonic()
+        if now - self.last_view < self.visualization_period:
+            return
+        self.last_view = now
+        for pub, xyz in ((self.pub_target, r.target), (self.pub_point, r.point_mass)):
+            pose = PoseStamped()
+            pose.header.frame_id, pose.header.stamp = FRAME_ID, stamp
+            pose.pose.position = to_point(xyz)
+            pose.pose.orientation.w = 1.0
+            pub.publish(pose)
+        self.pub_markers.publish(self.markers(r, stamp))
+
+    def markers(self, r, stamp) -> MarkerArray:
+        def marker(mid, mtype, scale, rgba):
+            m = Marker(ns='muscle_naf', id=mid, type=mtype, action=Marker.ADD)
+            m.header.frame_id, m.header.stamp = FRAME_ID, stamp
+            m.pose.orientation.w = 1.0
+            m.scale.x = m.scale.y = m.scale.z = scale
+            m.color = ColorRGBA(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+            return m
+        anchors = marker(0, Marker.SPHERE_LIST, 0.006, (0.6, 0.6, 0.6, 1.0))
+        anchors.points = [to_point(a) for a in self.layout.anchors]
+        muscles = marker(1, Marker.LINE_LIST, 0.002, (1.0, 0.0, 0.0, 1.0))
+        excitation = r.excitation if len(r.excitation) else np.zeros(self.task.num_muscles)
+        for anchor, a in zip(self.layout.anchors, excitation):
+            color = ColorRGBA(r=float(a), g=0.2, b=float(1.0 - a), a=1.0)  # blue idle, red excited
+            muscles.points += [to_point(anchor), to_point(r.point_mass)]
+            muscles.colors += [color, color]
+        target = marker(2, Marker.SPHERE, 2 * self.layout.success_threshold, (0.0, 0.8, 0.0, 0.6))
+        target.pose.position = to_point(r.target)
+        point = marker(3, Marker.SPHERE, 0.005, (0.0, 0.3, 1.0, 1.0))
+        point.pose.position = to_point(r.point_mass)
+        return MarkerArray(markers=[anchors, muscles, target, point])
+
+    def publish_diagnostics(self):
+        counts = {**self.counts, **self.bad_input.counts}
+        status = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.get_fully_qualified_name(),
+                                  message=f'{self.mode}, episode {self.task.episode}',
+                                  hardware_id=self.layout.name,
+                                  values=[KeyValue(key=k, value=str(v)) for k, v in sorted(counts.items())])
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(msg)
 
 
 def main(args=None):
-    sys.exit(not_implemented('muscle_sim_node'))
+    sigterm_as_keyboard_interrupt()
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = MuscleSimNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (LayoutError, ValueError) as err:  # bad configuration: one clear line, exit 2
+        print(f'muscle_sim_node: {err}', flush=True)
+        raise SystemExit(2)
+    finally:
+        if node is not None:
+            node.publish_diagnostics()
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

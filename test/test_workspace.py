@@ -84,8 +84,10 @@ import sys, rclpy
 from rclpy.node import Node
 rclpy.init()
 node = Node('interface_echo')
+from rclpy.serialization import deserialize_message, serialize_message
 got = {}
-expected = samples()
+# float32 fields round on the wire: compare with the same message after a local round trip.
+expected = {t: deserialize_message(serialize_message(m), type(m)) for t, m in samples().items()}
 for topic, msg in expected.items():
     node.create_subscription(type(msg), topic, lambda m, t=topic: got.setdefault(t, m), 10)
 print('READY', flush=True)
