@@ -6,6 +6,7 @@ before the gradient update runs, so the update overlaps with the simulator's ste
 """
 from __future__ import annotations
 
+import collections
 import csv
 import json
 import pathlib
@@ -14,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import rclpy
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 from muscle_naf.ros_common import (FRAME_ID, LATCHED_QOS, STREAM_QOS, declare, from_point,
@@ -95,6 +96,13 @@ class NafAgentNode(Node):
             self.streams.append(s)
         self.pub_summary = self.create_publisher(EpisodeSummary, 'episode_summary', STREAM_QOS)
         self.create_timer(1.0, self.check_simulators)
+        self.progress_period = declare(self, 'progress_period', 5.0,
+                                       'Wall time (s) between progress log lines; 0 disables.',
+                                       low=0.0, high=3600.0)
+        if self.progress_period > 0:
+            self.create_timer(self.progress_period, self.log_progress)
+        self.recent = collections.deque(maxlen=100)  # (final distance, success) of recent episodes
+        self.progress_mark = (time.monotonic(), 0)
 
         self.evaluating = self.mode == 'evaluate'
         self.eval_distances: list[float] = []
@@ -179,6 +187,7 @@ class NafAgentNode(Node):
         self.pub_summary.publish(summary)
         self.episode_csv.writerow([mode, s.namespace, fb.episode, fb.step, f'{s.total_reward:.4f}',
                                    f'{fb.distance:.6f}', int(fb.terminal), self.agent.total_steps])
+        self.recent.append((float(fb.distance), bool(fb.terminal)))
         if self.evaluating:
             self.eval_distances.append(float(fb.distance))
             self.eval_successes.append(bool(fb.terminal))
@@ -192,10 +201,9 @@ class NafAgentNode(Node):
         path = self.save_checkpoint('final')
         self.get_logger().info(f'training done at {self.agent.total_steps} steps; saved {path}')
         if self.eval_episodes > 0:
+            # The simulators have already started their next episodes: those are evaluated.
             self.evaluating = True
-            for s in self.streams:  # evaluate on fresh episodes, noise off
-                if s.reset_client.service_is_ready():
-                    s.reset_client.call_async(ResetEpisode.Request())
+            self.recent.clear()
         else:
             self.finished = True
 
@@ -219,6 +227,23 @@ class NafAgentNode(Node):
         self.agent.save(path)
         self.last_checkpoint_step = self.agent.total_steps
         return path
+
+    def log_progress(self):
+        if self.agent is None:
+            self.get_logger().info('waiting for a simulator (muscle_layout)')
+            return
+        now, steps = time.monotonic(), self.agent.total_steps
+        rate = (steps - self.progress_mark[1]) / max(now - self.progress_mark[0], 1e-9)
+        self.progress_mark = (now, steps)
+        phase = 'evaluate' if self.evaluating else self.mode
+        line = f'{phase}: {steps} steps, {rate:.0f} steps/s'
+        if self.evaluating:
+            line += f', {len(self.eval_distances)}/{self.eval_episodes} episodes'
+        if self.recent:
+            d, ok = zip(*self.recent)
+            line += (f', last {len(d)} episodes: success {100 * np.mean(ok):.0f} %, '
+                     f'mean final distance {1000 * np.mean(d):.1f} mm')
+        self.get_logger().info(line)
 
     def check_simulators(self):
         now = time.monotonic()
@@ -245,8 +270,10 @@ def main(args=None):
     code = 0
     try:
         node = NafAgentNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
         while rclpy.ok() and not node.finished:
-            rclpy.spin_once(node, timeout_sec=0.1)
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ConfigError, ValueError) as err:
