@@ -142,12 +142,14 @@ def main(argv=None) -> int:
                 ros += ['-r', f'__ns:=/{ns}']
             procs.append(Process(f'sim{i}', [executable('muscle_sim_node'), *ros], env,
                                  run_dir / 'logs'))
-        if not args.no_record:
-            rec = ['--ros-args', '-p', f'output_dir:={run_dir / "bags"}']
-            if len(namespaces) > 1:
-                rec += ['-p', 'namespaces:=' + json.dumps(namespaces)]
-            procs.append(Process('recorder', [executable('episode_recorder'), *rec], env,
-                                 run_dir / 'logs'))
+        if not args.no_record:  # one recorder per simulator namespace
+            for i, ns in enumerate(namespaces):
+                rec = ['--ros-args', '-p', f'output_dir:={run_dir / "bags" / (ns or "env")}',
+                       '-p', f'run_name:={run_dir.name}']
+                if ns:
+                    rec += ['-r', f'__ns:=/{ns}']
+                procs.append(Process(f'recorder{i}', [executable('episode_recorder'), *rec], env,
+                                     run_dir / 'logs'))
         agent_ros = ['--ros-args', '-p', f'mode:={args.mode}', '-p', f'config:={agent_config}',
                      '-p', f'run_dir:={run_dir}', '-p', f'seed:={args.seed}',
                      '-p', f'train_steps:={args.steps}',

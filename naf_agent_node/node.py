@@ -21,7 +21,6 @@ from rclpy.node import Node
 from muscle_naf.ros_common import (FRAME_ID, LATCHED_QOS, STREAM_QOS, declare, from_point,
                                    sigterm_as_keyboard_interrupt)
 from muscle_naf_msgs.msg import EpisodeSummary, MuscleExcitation, MuscleLayout, StepFeedback
-from muscle_naf_msgs.srv import ResetEpisode
 from naf_agent_node.agent import NAFAgent
 from naf_agent_node.config import ConfigError, load_agent_config
 from naf_agent_node.evaluation import summarize_final_distances
@@ -33,7 +32,7 @@ class Stream:
     index: int
     namespace: str
     publisher: object = None
-    reset_client: object = None
+    summary_publisher: object = None
     layout: MuscleLayout | None = None
     episode: int = -1           # simulator episode being played, -1 before the first
     step: int = -1              # last step index answered
@@ -88,13 +87,15 @@ class NafAgentNode(Node):
             prefix = f'{ns.strip("/")}/' if ns.strip('/') else ''
             s = Stream(index=i, namespace=ns.strip('/'))
             s.publisher = self.create_publisher(MuscleExcitation, prefix + 'excitation', STREAM_QOS)
-            s.reset_client = self.create_client(ResetEpisode, prefix + 'reset_episode')
+            # Summaries go to the simulator's namespace, so each namespace holds a complete
+            # record of its episodes (one recorder per namespace).
+            s.summary_publisher = self.create_publisher(EpisodeSummary, prefix + 'episode_summary',
+                                                        STREAM_QOS)
             self.create_subscription(MuscleLayout, prefix + 'muscle_layout',
                                      lambda m, s=s: self.on_layout(s, m), LATCHED_QOS)
             self.create_subscription(StepFeedback, prefix + 'step_feedback',
                                      lambda m, s=s: self.on_feedback(s, m), STREAM_QOS)
             self.streams.append(s)
-        self.pub_summary = self.create_publisher(EpisodeSummary, 'episode_summary', STREAM_QOS)
         self.create_timer(1.0, self.check_simulators)
         self.progress_period = declare(self, 'progress_period', 5.0,
                                        'Wall time (s) between progress log lines; 0 disables.',
@@ -103,6 +104,7 @@ class NafAgentNode(Node):
             self.create_timer(self.progress_period, self.log_progress)
         self.recent = collections.deque(maxlen=100)  # (final distance, success) of recent episodes
         self.progress_mark = (time.monotonic(), 0)
+        self.train_clock = None  # (wall time, agent steps) when this process started stepping
 
         self.evaluating = self.mode == 'evaluate'
         self.eval_distances: list[float] = []
@@ -161,6 +163,8 @@ class NafAgentNode(Node):
             if fb.terminal or fb.truncated:
                 self.end_episode(s, fb)
                 return
+        if self.train_clock is None:
+            self.train_clock = (time.monotonic(), self.agent.total_steps)
         s.step, s.obs = fb.step, obs
         s.action = self.agent.act(obs, explore=learning, stream=s.index)
         out = MuscleExcitation(episode=fb.episode, step=fb.step, excitation=s.action.tolist())
@@ -184,7 +188,7 @@ class NafAgentNode(Node):
                                  total_steps=int(self.agent.total_steps))
         summary.header.frame_id = FRAME_ID
         summary.header.stamp = self.get_clock().now().to_msg()
-        self.pub_summary.publish(summary)
+        s.summary_publisher.publish(summary)
         self.episode_csv.writerow([mode, s.namespace, fb.episode, fb.step, f'{s.total_reward:.4f}',
                                    f'{fb.distance:.6f}', int(fb.terminal), self.agent.total_steps])
         self.recent.append((float(fb.distance), bool(fb.terminal)))
@@ -197,7 +201,18 @@ class NafAgentNode(Node):
             self.finish_training()
 
     # --- phase changes ---------------------------------------------------------------------
+    def write_training_stats(self):
+        if self.train_clock is None:
+            return
+        wall = time.monotonic() - self.train_clock[0]
+        steps = self.agent.total_steps - self.train_clock[1]
+        stats = {'steps': steps, 'total_steps': self.agent.total_steps, 'wall_s': wall,
+                 'steps_per_s': steps / max(wall, 1e-9), 'simulators': len(self.streams),
+                 'updates': self.agent.updates, 'episodes': self.agent.episodes}
+        (self.run_dir / 'training.json').write_text(json.dumps(stats, indent=2))
+
     def finish_training(self):
+        self.write_training_stats()
         path = self.save_checkpoint('final')
         self.get_logger().info(f'training done at {self.agent.total_steps} steps; saved {path}')
         if self.eval_episodes > 0:
@@ -258,6 +273,7 @@ class NafAgentNode(Node):
 
     def shutdown(self):
         if self.agent is not None and self.mode == 'train' and not self.evaluating:
+            self.write_training_stats()
             path = self.save_checkpoint('latest')
             self.get_logger().info(f'saved {path}')
         self.episode_log.close()

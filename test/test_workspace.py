@@ -143,3 +143,32 @@ def test_reset_episode_service_types_roundtrip_serialization():
     resp = ResetEpisode.Response(success=False, message='non-finite target')
     resp.feedback.episode = 5
     assert deserialize_message(serialize_message(resp), ResetEpisode.Response) == resp
+
+
+@pytest.mark.parametrize('executable,args', [
+    ('muscle_sim_node', ['--ros-args', '-p', 'env:=point2d_6']),
+    ('naf_agent_node', ['--ros-args', '-p', 'mode:=train', '-p', 'run_dir:={tmp}']),
+    ('episode_recorder', ['--ros-args', '-p', 'output_dir:={tmp}']),
+])
+def test_executable_starts_runs_and_stops_cleanly(executable, args, tmp_path):
+    """Start each node the way `ros2 run` does, check it stays up, stop it with Ctrl-C."""
+    argv = [str(resolve_like_ros2run(executable))] + [a.format(tmp=tmp_path) for a in args]
+    proc = subprocess.Popen(argv, env=ros_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+    try:
+        proc.wait(timeout=4)
+    except subprocess.TimeoutExpired:
+        pass  # still running: what a node should do
+    assert proc.poll() is None, f'{executable} exited early:\n{proc.communicate()[0]}'
+    out = stop(proc, signal.SIGINT)
+    assert proc.returncode == 0, f'{executable} exited with {proc.returncode}:\n{out}'
+    assert 'Traceback' not in out, out
+
+
+def test_bringup_help_and_bad_arguments():
+    exe = str(resolve_like_ros2run('muscle_naf_bringup'))
+    ok = subprocess.run([exe, '--help'], capture_output=True, text=True, timeout=30)
+    assert ok.returncode == 0 and 'train' in ok.stdout
+    bad = subprocess.run([exe, 'evaluate', '--env', 'point2d_6'], capture_output=True,
+                         text=True, timeout=30, env=ros_env())
+    assert bad.returncode == 2 and 'checkpoint' in bad.stderr

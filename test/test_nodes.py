@@ -1,0 +1,205 @@
+"""Issue 5: the simulation node and the agent node over real DDS, as separate processes."""
+import json
+import math
+import pathlib
+import signal
+import subprocess
+
+import numpy as np
+import pytest
+import rclpy
+
+from ros_helpers import ROOT, ros_env, stop
+from sim_client import SimClient
+
+CONFIG = ROOT / 'config'
+
+
+def executable(name):
+    """Resolved the way `ros2 run muscle_naf <name>` does it."""
+    from ament_index_python.packages import get_package_prefix
+    return str(pathlib.Path(get_package_prefix('muscle_naf'), 'lib', 'muscle_naf', name))
+
+
+def start_node(name, *ros_args, namespace=''):
+    argv = [executable(name), '--ros-args', *ros_args]
+    if namespace:
+        argv += ['-r', f'__ns:=/{namespace}']
+    return subprocess.Popen(argv, env=ros_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+@pytest.fixture(scope='module', autouse=True)
+def ros_context():
+    ros_env()  # claims this process's ROS_DOMAIN_ID before rclpy.init reads it
+    rclpy.init()
+    yield
+    rclpy.try_shutdown()
+
+
+@pytest.fixture
+def sim_factory():
+    procs = []
+
+    def start(env='point2d_6', *extra, namespace=''):
+        proc = start_node('muscle_sim_node', '--params-file', str(CONFIG / f'{env}.yaml'),
+                          *extra, namespace=namespace)
+        procs.append(proc)
+        return proc
+    yield start
+    for proc in procs:
+        out = stop(proc)
+        assert proc.returncode == 0, f'sim node exited with {proc.returncode}:\n{out}'
+
+
+@pytest.fixture
+def client():
+    clients = []
+
+    def make(namespace=''):
+        c = SimClient(namespace, name=f'test_client_{len(clients)}')
+        clients.append(c)
+        return c
+    yield make
+    for c in clients:
+        c.destroy()
+
+
+def expected_reward(prev_d, new_d, step, threshold, omega=5.0):
+    """The paper's rule, written independently of the core's reward function."""
+    if new_d <= threshold:
+        return omega, True
+    if new_d < prev_d:
+        return 1.0 / step, False
+    return -1.0, False
+
+
+def test_plain_client_reaches_target_with_static_optimisation(sim_factory, client):
+    from muscle_sim_node.layout import load_layout
+    from muscle_sim_node.static_opt import StaticOptimizationController
+    sim_factory('point2d_6', '-p', 'seed:=3', '-p', 'feedback_timeout:=5.0')
+    c = client()
+    layout_msg = c.wait_ready()
+    assert layout_msg.env_name == 'point2d_6' and len(layout_msg.muscle_names) == 6
+    assert layout_msg.header.frame_id == 'world'
+    controller = StaticOptimizationController(load_layout('point2d_6'))
+    # Start from a known state: a reset to a target inside the domain.
+    target = np.array([0.015, 0.0, -0.01])
+    response = c.reset(target)
+    assert response.success, response.message
+    episode = response.feedback.episode
+    c.spin_until(lambda: any(f.episode == episode and f.step == 0 for f in c.feedback), 10, 'step 0')
+    first = [f for f in c.feedback if f.episode == episode and f.step == 0][-1]
+    assert np.allclose([first.target.x, first.target.y, first.target.z], target, atol=1e-9)
+    excitation = controller.excitation(target)
+    prev = first
+    for step in range(0, 20):
+        n = len(c.feedback)
+        c.send(episode, step, excitation)
+        fb = c.next_feedback(n)
+        assert (fb.episode, fb.step) == (episode, step + 1)
+        reward, terminal = expected_reward(prev.distance, fb.distance, fb.step, 0.005)
+        assert fb.reward == pytest.approx(reward, rel=1e-5), (prev.distance, fb.distance)
+        assert fb.terminal == terminal and not fb.truncated
+        assert len(fb.excitation) == 6 and len(fb.muscle_force) == 6
+        prev = fb
+        if fb.terminal:
+            break
+    assert prev.terminal, f'static optimisation did not reach the target: {prev.distance} m'
+    assert prev.distance <= 0.005
+    # After the terminal step the next episode starts by itself.
+    c.spin_until(lambda: any(f.episode == episode + 1 and f.step == 0 for f in c.feedback), 10,
+                 'the next episode')
+
+
+def test_truncation_at_step_limit_and_params_file_honoured(sim_factory, client):
+    sim_factory('point2d_14', '-p', 'max_episode_steps:=5', '-p', 'seed:=1')
+    c = client()
+    layout = c.wait_ready()
+    assert layout.env_name == 'point2d_14'
+    assert len(layout.muscle_names) == 14 and len(layout.anchors) == 14
+    assert layout.max_episode_steps == 5
+    c.spin_until(lambda: c.feedback, 10, 'step 0')
+    episode = c.feedback[-1].episode
+    zero = np.zeros(14)
+    for step in range(5):
+        n = len(c.feedback)
+        c.send(episode, step, zero)
+        fb = c.next_feedback(n)
+        assert len(fb.muscle_force) == 14
+    assert fb.step == 5 and fb.truncated and not fb.terminal
+
+
+def test_bad_inputs_are_survived_counted_and_do_not_advance(sim_factory, client):
+    sim = sim_factory('point2d_6', '-p', 'seed:=2', '-p', 'feedback_timeout:=30.0')
+    c = client()
+    c.wait_ready()
+    c.spin_until(lambda: c.feedback, 10, 'step 0')
+    episode = c.feedback[-1].episode
+    from std_msgs.msg import Float64MultiArray
+    c.send(episode, 0, [0.5] * 5)                       # wrong length
+    c.send(episode, 0, [math.nan] + [0.5] * 5)          # NaN
+    c.send(episode, 0, [math.inf] * 6)                  # Inf
+    c.pub_array.publish(Float64MultiArray(data=[0.1] * 7))  # wrong length, other input
+    c.send(episode, 4, [0.5] * 6)                       # stale / future step
+    c.send(episode + 7, 0, [0.5] * 6)                   # wrong episode
+    c.spin_for(1.5)
+    assert sim.poll() is None, 'sim node died on bad input'
+    assert len([f for f in c.feedback if f.step > 0]) == 0, 'a bad excitation advanced the episode'
+    c.spin_until(lambda: int(c.diagnostics.get('rejected_wrong_length', 0)) >= 2, 5, 'diagnostics')
+    assert int(c.diagnostics['rejected_non_finite']) == 2
+    assert int(c.diagnostics['stale_or_duplicate']) == 2
+    # Out-of-range values are clipped (documented clamp), counted, and do advance.
+    n = len(c.feedback)
+    c.send(episode, 0, [2.0, -1.0, 0.5, 0.5, 0.5, 0.5])
+    fb = c.next_feedback(n)
+    assert fb.step == 1 and list(fb.excitation[:2]) == [1.0, 0.0]
+    c.spin_until(lambda: int(c.diagnostics.get('clipped_out_of_range', 0)) == 1, 5, 'clip count')
+    # A duplicate of the step just answered does not advance a second time.
+    c.send(episode, 0, [0.5] * 6)
+    c.spin_for(0.5)
+    assert len(c.feedback) == n + 1
+    # A non-finite reset target is refused, the node lives on.
+    response = c.reset([math.nan, 0.0, 0.0])
+    assert not response.success and 'non-finite' in response.message
+    assert sim.poll() is None
+
+
+def test_lost_excitation_does_not_deadlock(sim_factory, client):
+    sim_factory('point2d_6', '-p', 'seed:=4', '-p', 'feedback_timeout:=0.3')
+    c = client()
+    c.wait_ready()
+    c.spin_until(lambda: c.feedback, 10, 'step 0')
+    # We "lose" our answer: the node republishes the same feedback until one arrives.
+    n = len(c.feedback)
+    c.spin_until(lambda: len(c.feedback) >= n + 2, 5, 'republished feedback')
+    repeats = c.feedback[n:]
+    assert all((f.episode, f.step) == (c.feedback[n - 1].episode, 0) for f in repeats)
+    n = len(c.feedback)
+    c.send(repeats[-1].episode, 0, [0.3] * 6)
+    fb = c.spin_until(lambda: next((f for f in c.feedback[n:] if f.step == 1), None), 5, 'step 1')
+    assert fb.episode == repeats[-1].episode
+
+
+def test_realtime_mode_steps_with_held_untagged_excitation(sim_factory, client):
+    sim_factory('point2d_6', '-p', 'mode:=realtime', '-p', 'control_period:=0.05',
+                '-p', 'seed:=5')
+    c = client()
+    c.wait_ready()
+    from std_msgs.msg import Float64MultiArray
+    c.spin_until(lambda: len(c.feedback) > 3, 5, 'timer-driven steps')
+    c.pub_array.publish(Float64MultiArray(data=[1.0, 0, 0, 0, 0, 0]))
+    c.spin_until(lambda: any(list(f.excitation) == [1.0, 0, 0, 0, 0, 0] for f in c.feedback), 5,
+                 'held excitation applied')
+    n = len(c.feedback)
+    c.spin_for(0.5)
+    later = c.feedback[n:]
+    assert len(later) >= 4, 'the timer stopped stepping'
+    assert all(list(f.excitation) == [1.0, 0, 0, 0, 0, 0] for f in later if f.step > 0)
+
+
+def test_bad_configuration_exits_2_with_a_clear_message():
+    proc = start_node('muscle_sim_node', '-p', 'env:=no_such_env')
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 2, out
+    assert 'no_such_env' in out and 'Traceback' not in out
