@@ -1,7 +1,360 @@
-import sys
+"""episode_recorder: records the stack's topics into rosbag2 bags, one bag per episode.
 
-from muscle_naf.placeholder import not_implemented
+Subscriptions are raw (serialized CDR, no deserialization on the hot path) and the bytes go
+unchanged into rosbags' rosbag2 Writer (MCAP by default, sqlite3 optional). Custom types are
+registered from muscle_naf_msgs' .msg files, so each bag embeds its message definitions.
+See docs/RECORDING.md for the episode attribution rules, late-join and loss figures.
+"""
+from __future__ import annotations
+
+import datetime
+import pathlib
+import signal
+import time
+from collections import OrderedDict
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+from rclpy.signals import SignalHandlerOptions
+from rcl_interfaces.msg import ParameterDescriptor
+
+from muscle_naf.bag_common import (BAG_VERSION, CD_PREFIX, LATCHED_TOPICS, STACK_TOPICS,
+                                   build_typestore, rclpy_qos_to_rosbags)
+
+SPLIT_MODES = ('episode', 'episodes', 'run')
+# Topics whose messages carry their own episode number (field `episode`).
+EPISODE_TAGGED = {
+    'muscle_naf_msgs/msg/StepFeedback',
+    'muscle_naf_msgs/msg/MuscleExcitation',
+    'muscle_naf_msgs/msg/EpisodeSummary',
+}
+PENDING_LIMIT = 10000  # untagged messages kept while no episode has been seen yet
+
+
+def _import_type(type_name: str):
+    """'pkg/msg/Name' -> the rclpy message class."""
+    import importlib
+    pkg, kind, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+
+
+class BagSink:
+    """One open rosbag2 bag: lazily added connections, message counts, episodes contained."""
+
+    def __init__(self, path: pathlib.Path, storage: str, typestore, custom: dict):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+        self.path = path
+        self.writer = Writer(path, version=BAG_VERSION, storage_plugin=plugin)
+        self.writer.open()
+        self.typestore = typestore
+        self.custom = dict(custom)
+        self.connections = {}
+        self.count = 0
+        self.episodes: set[int] = set()
+        self.superseded_at = None  # monotonic time a later bag was opened
+        self.summarized = False  # EpisodeSummary of the last episode of this bag seen
+
+    def write(self, topic: str, type_name: str, qos_list, stamp: int, data: bytes):
+        conn = self.connections.get(topic)
+        if conn is None:
+            msgdef, _ = self.typestore.generate_msgdef(type_name, ros_version=2)
+            conn = self.writer.add_connection(
+                topic, type_name, msgdef=msgdef, rihs01=self.typestore.hash_rihs01(type_name),
+                offered_qos_profiles=qos_list)
+            self.connections[topic] = conn
+        self.writer.write(conn, stamp, data)
+        self.count += 1
+
+    def close(self):
+        for key, value in self.custom.items():
+            self.writer.set_custom_data(CD_PREFIX + key, str(value))
+        eps = sorted(self.episodes)
+        self.writer.set_custom_data(CD_PREFIX + 'episodes', ','.join(map(str, eps)))
+        self.writer.close()
+
+
+class EpisodeRecorder(Node):
+
+    def __init__(self):
+        super().__init__('episode_recorder')
+        stamp = datetime.datetime.now().strftime('%Y%m%d_%H%M%S')
+
+        def declare(name, default, description):
+            return self.declare_parameter(
+                name, default, ParameterDescriptor(description=description)).value
+
+        self.run_name = declare('run_name', f'run_{stamp}',
+                                'Run name: prefix of every bag name')
+        out = declare('output_dir', '',
+                      'Run folder receiving the bags (default: ./bags/<run_name>)')
+        topics = declare('topics', list(STACK_TOPICS),
+                         'Topics to record, relative to the node namespace or absolute')
+        self.storage = declare('storage', 'mcap', 'Bag storage: mcap or sqlite3')
+        self.split = declare('split', 'episode',
+                             'episode: one bag per episode; episodes: one bag per '
+                             'episodes_per_bag episodes; run: one bag for the run')
+        self.per_bag = declare('episodes_per_bag', 10, 'Episodes per bag when split=episodes')
+        self.close_delay = declare(
+            'close_delay', 2.0,
+            'Seconds a superseded bag stays open for late messages when its EpisodeSummary '
+            'has not arrived (0.2 s after the summary)')
+        if self.storage not in ('mcap', 'sqlite3'):
+            raise ValueError(f"storage must be 'mcap' or 'sqlite3', not {self.storage!r}")
+        if self.split not in SPLIT_MODES:
+            raise ValueError(f'split must be one of {SPLIT_MODES}, not {self.split!r}')
+        if self.per_bag < 1:
+            raise ValueError('episodes_per_bag must be >= 1')
+        self.out_dir = pathlib.Path(out) if out else pathlib.Path('bags') / self.run_name
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+
+        self.typestore = build_typestore()
+        self.subs = {}          # resolved topic -> Subscription
+        self.types = {}         # resolved topic -> type name
+        self.offered = {}       # resolved topic -> [rosbags Qos] last seen
+        self.latched = {}       # resolved topic -> [stamp, data, written]
+        self.received = {}      # resolved topic -> messages received
+        self.wanted = []        # resolved topics whose type is not known yet
+        self.bags: OrderedDict = OrderedDict()  # key -> BagSink (open)
+        self.closed = []        # (path, count) of closed bags
+        self.pending = []       # untagged messages before the first episode
+        self.current_episode = None  # from step_feedback
+        self.last_episode = None     # from any episode-tagged message
+        self.summarized: set[int] = set()
+        self.callbacks = 0
+        self.stop_stamp = None  # set by the signal handler (time.time_ns())
+        self.after_stop = set()
+
+        for topic in topics:
+            resolved = self.resolve_topic_name(topic)
+            rel = topic.rsplit('/', 1)[-1]
+            if rel in STACK_TOPICS:
+                self._subscribe(resolved, STACK_TOPICS[rel])
+            else:
+                self.wanted.append(resolved)
+        self.create_timer(0.1, self._housekeeping)
+        self._last_graph = 0.0
+        self.get_logger().info(
+            f'recording {sorted(self.subs) + self.wanted} to {self.out_dir} '
+            f'({self.storage}, split={self.split})')
+
+    # ------------------------------------------------------------------ subscriptions
+    def _sub_qos(self, topic, reliable=True):
+        rel = topic.rsplit('/', 1)[-1]
+        if rel in LATCHED_TOPICS:
+            return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                              reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                          reliability=(ReliabilityPolicy.RELIABLE if reliable
+                                       else ReliabilityPolicy.BEST_EFFORT),
+                          durability=DurabilityPolicy.VOLATILE)
+
+    def _subscribe(self, topic, type_name, reliable=True):
+        try:
+            self.typestore.generate_msgdef(type_name, ros_version=2)
+            msg_class = _import_type(type_name)
+        except Exception as exc:  # noqa: BLE001
+            self.get_logger().error(f'cannot record {topic} ({type_name}): {exc}')
+            return
+        self.types[topic] = type_name
+        self.received.setdefault(topic, 0)
+        self.subs[topic] = self.create_subscription(
+            msg_class, topic, lambda data, info, t=topic: self._on_message(t, data, info),
+            self._sub_qos(topic, reliable), raw=True)
+
+    def _refresh_offered(self, topic):
+        infos = self.get_publishers_info_by_topic(topic)
+        if infos:
+            self.offered[topic] = [rclpy_qos_to_rosbags(i.qos_profile) for i in infos]
+        return infos
+
+    def _housekeeping(self):
+        now = time.monotonic()
+        if now - self._last_graph > 1.0:
+            self._last_graph = now
+            for topic in list(self.wanted):
+                names = dict(self.get_topic_names_and_types())
+                if topic in names and names[topic]:
+                    self.wanted.remove(topic)
+                    self._subscribe(topic, names[topic][0])
+            for topic, sub in list(self.subs.items()):
+                infos = self._refresh_offered(topic)
+                best_effort = any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+                                  for i in infos)
+                if best_effort and sub.qos_profile.reliability == ReliabilityPolicy.RELIABLE \
+                        and topic.rsplit('/', 1)[-1] not in LATCHED_TOPICS:
+                    # A reliable reader cannot match a best-effort writer (ros2 bag adapts too).
+                    self.get_logger().warn(f'{topic}: best-effort publisher, resubscribing')
+                    self.destroy_subscription(sub)
+                    self._subscribe(topic, self.types[topic], reliable=False)
+        self._close_finished(now)
+
+    # ------------------------------------------------------------------ routing
+    def _key(self, episode):
+        if self.split == 'episode':
+            return episode
+        if self.split == 'episodes':
+            return episode // self.per_bag
+        return 0
+
+    def _bag_name(self, key):
+        if self.split == 'episode':
+            name = f'{self.run_name}_ep{key:06d}'
+        elif self.split == 'episodes':
+            first = key * self.per_bag
+            name = f'{self.run_name}_ep{first:06d}-{first + self.per_bag - 1:06d}'
+        else:
+            name = self.run_name
+        path, n = self.out_dir / name, 0
+        while path.exists():  # e.g. the simulator restarted its episode count
+            n += 1
+            path = self.out_dir / f'{name}_{n}'
+        return path
+
+    def _open_bag(self, key, stamp):
+        custom = {'run': self.run_name, 'namespace': self.get_namespace(),
+                  'split': self.split, 'recorder': self.get_fully_qualified_name()}
+        copies = [t for t, v in self.latched.items() if v[2]]
+        if copies:
+            custom['latched_copies'] = ','.join(sorted(copies))
+        bag = BagSink(self._bag_name(key), self.storage, self.typestore, custom)
+        now = time.monotonic()
+        for other in self.bags.values():
+            if other.superseded_at is None:
+                other.superseded_at = now
+        self.bags[key] = bag
+        self.get_logger().info(f'opened bag {bag.path}')
+        # Self-contained bags: the latched layout again, stamped at the bag's start.
+        for topic in copies:
+            bag.write(topic, self.types[topic], self.offered.get(topic, []), stamp,
+                      self.latched[topic][1])
+        for item in self.pending:
+            self._write(bag, *item)
+        self.pending.clear()
+        return bag
+
+    def _write(self, bag, topic, stamp, data):
+        if topic not in self.offered:
+            self._refresh_offered(topic)
+        bag.write(topic, self.types[topic], self.offered.get(topic, []), stamp, data)
+        if topic in self.latched:
+            self.latched[topic][2] = True
+
+    def _on_message(self, topic, data, info):
+        stamp = info.get('received_timestamp') or time.time_ns()
+        self.callbacks += 1
+        self.received[topic] += 1
+        if self.stop_stamp is not None and stamp > self.stop_stamp:
+            self.after_stop.add(topic)
+        type_name = self.types[topic]
+        if topic.rsplit('/', 1)[-1] in LATCHED_TOPICS or \
+                self.subs[topic].qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL:
+            self.latched[topic] = [stamp, data, False]
+        episode = None
+        if type_name in EPISODE_TAGGED:
+            msg = deserialize_message(data, _import_type(type_name))
+            episode = int(msg.episode)
+            self.last_episode = episode
+            if type_name.endswith('/StepFeedback'):
+                self.current_episode = episode
+        else:
+            episode = self.current_episode if self.current_episode is not None \
+                else self.last_episode
+        if episode is None:  # nothing says which episode yet: keep for the first bag
+            if len(self.pending) < PENDING_LIMIT:
+                self.pending.append((topic, stamp, data))
+            return
+        key = self._key(episode)
+        bag = self.bags.get(key)
+        if bag is None:
+            bag = self._open_bag(key, stamp)
+        self._write(bag, topic, stamp, data)
+        bag.episodes.add(episode)
+        if type_name.endswith('/EpisodeSummary'):
+            self.summarized.add(episode)
+            if self.split == 'episode' or (
+                    self.split == 'episodes' and episode % self.per_bag == self.per_bag - 1):
+                bag.summarized = True
+
+    def _close_finished(self, now):
+        for key, bag in list(self.bags.items()):
+            if bag.superseded_at is None:
+                continue
+            delay = 0.2 if bag.summarized else self.close_delay
+            if now - bag.superseded_at >= delay:
+                self._close(key)
+
+    def _close(self, key):
+        bag = self.bags.pop(key)
+        bag.close()
+        self.closed.append((bag.path, bag.count))
+        self.get_logger().info(f'closed bag {bag.path} ({bag.count} messages)')
+
+    def close_all(self):
+        if self.pending and not self.bags:  # messages but never an episode number
+            self._open_bag(-1 if self.split != 'run' else 0, self.pending[0][1])
+        for key in list(self.bags):
+            self._close(key)
+        total = sum(self.received.values())
+        self.get_logger().info(
+            f'recorder stopped: {total} messages received, {len(self.closed)} bags closed; '
+            f'received per topic: {dict(sorted(self.received.items()))}')
+
+    def drain(self, executor, max_seconds=2.0, idle_seconds=0.1):
+        """After a stop signal: take what the middleware already holds, then return.
+
+        Ends when no callback ran for idle_seconds, or every subscription delivered a
+        message received after the signal, or after max_seconds.
+        """
+        deadline = time.monotonic() + max_seconds
+        idle_since = time.monotonic()
+        while time.monotonic() < deadline:
+            before = self.callbacks
+            executor.spin_once(timeout_sec=0.02)
+            now = time.monotonic()
+            if self.callbacks != before:
+                idle_since = now
+            elif now - idle_since >= idle_seconds:
+                return
+            if self.subs and set(self.subs) <= self.after_stop:
+                return
 
 
 def main(args=None):
-    sys.exit(not_implemented('episode_recorder'))
+    # rclpy's own SIGINT/SIGTERM handlers shut the context down at once, before the
+    # messages the middleware already holds can be taken; ours only ask the loop to stop.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    stop = {'signal': None}
+
+    def on_signal(signum, _frame):
+        if stop['signal'] is None:
+            stop['signal'] = signum
+            if node is not None:
+                node.stop_stamp = time.time_ns()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        node = EpisodeRecorder()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        print('episode_recorder: ready', flush=True)
+        while stop['signal'] is None:
+            executor.spin_once(timeout_sec=0.1)
+        node.drain(executor)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.close_all()
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

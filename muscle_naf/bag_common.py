@@ -1,0 +1,190 @@
+"""Shared pieces of the episode recorder, replay and report: types, QoS, bag discovery, errors.
+
+Everything here is importable without rclpy except the QoS helpers, which import it lazily.
+"""
+from __future__ import annotations
+
+import pathlib
+import sys
+
+# The stack's topics (relative names) and their types: the recorder's default topic list.
+STACK_TOPICS = {
+    'step_feedback': 'muscle_naf_msgs/msg/StepFeedback',
+    'excitation': 'muscle_naf_msgs/msg/MuscleExcitation',
+    'excitation_array': 'std_msgs/msg/Float64MultiArray',
+    'episode_summary': 'muscle_naf_msgs/msg/EpisodeSummary',
+    'target_pose': 'geometry_msgs/msg/PoseStamped',
+    'point_mass_pose': 'geometry_msgs/msg/PoseStamped',
+    'muscle_layout': 'muscle_naf_msgs/msg/MuscleLayout',
+    'muscle_markers': 'visualization_msgs/msg/MarkerArray',
+}
+# Topics published with TRANSIENT_LOCAL durability (latched) by the stack.
+LATCHED_TOPICS = {'muscle_layout'}
+
+CUSTOM_PACKAGE = 'muscle_naf_msgs'
+# rosbag2 metadata version: 8 is what Jazzy's rosbag2 writes and reads (version 9 stores
+# offered_qos_profiles as a YAML list, which Jazzy's `ros2 bag` cannot parse).
+BAG_VERSION = 8
+# custom_data keys written by the recorder into each bag's metadata.yaml.
+CD_PREFIX = 'muscle_naf.'
+
+
+class BagError(Exception):
+    """A bag (or something given as a bag) cannot be used; str() is a one-line reason."""
+
+
+def msg_files() -> dict[str, pathlib.Path]:
+    """Map 'muscle_naf_msgs/msg/Name' -> .msg file: installed share dir first, else msg_defs/."""
+    candidates = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        candidates.append(pathlib.Path(get_package_share_directory(CUSTOM_PACKAGE)) / 'msg')
+    except Exception:  # not installed / no ament index: fall back to the source tree
+        pass
+    candidates.append(pathlib.Path(__file__).resolve().parents[1] / 'msg_defs' / 'msg')
+    for folder in candidates:
+        files = sorted(folder.glob('*.msg'))
+        if files:
+            return {f'{CUSTOM_PACKAGE}/msg/{f.stem}': f for f in files}
+    return {}
+
+
+def build_typestore():
+    """A rosbags Jazzy typestore with the custom muscle_naf_msgs types registered."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+    store = get_typestore(Stores.ROS2_JAZZY)
+    types = {}
+    for name, path in msg_files().items():
+        types.update(get_types_from_msg(path.read_text(encoding='utf-8'), name))
+    store.register(types)
+    return store
+
+
+# ---------------------------------------------------------------------------- QoS conversion
+def rclpy_qos_to_rosbags(profile):
+    """rclpy QoSProfile -> rosbags.interfaces.Qos (enum values are the rmw ones in both)."""
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+
+    def dur(d):
+        ns = d.nanoseconds
+        return QosTime(ns // 10**9, ns % 10**9)
+
+    def enum(cls, value, unknown):
+        try:
+            return cls(int(value))
+        except ValueError:
+            return cls(unknown)
+
+    return Qos(
+        history=enum(QosHistory, profile.history, QosHistory.UNKNOWN.value),
+        depth=int(profile.depth),
+        reliability=enum(QosReliability, profile.reliability, QosReliability.UNKNOWN.value),
+        durability=enum(QosDurability, profile.durability, QosDurability.UNKNOWN.value),
+        deadline=dur(profile.deadline),
+        lifespan=dur(profile.lifespan),
+        liveliness=enum(QosLiveliness, profile.liveliness, QosLiveliness.UNKNOWN.value),
+        liveliness_lease_duration=dur(profile.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions),
+    )
+
+
+def rosbags_qos_to_rclpy(qos_list, min_depth: int = 0):
+    """QoS for a replay publisher from a bag's offered_qos_profiles (like `ros2 bag play`).
+
+    Reliability and durability come from the recorded profiles (reliable only if every
+    recorded publisher was reliable; transient-local if any was); depth is the largest
+    recorded depth, at least min_depth. No profile -> reliable, volatile.
+    """
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rosbags.interfaces import QosDurability, QosReliability
+    depth = max([q.depth for q in qos_list if q.depth > 0] + [10, min_depth])
+    reliable = all(q.reliability != QosReliability.BEST_EFFORT for q in qos_list)
+    latched = any(q.durability == QosDurability.TRANSIENT_LOCAL for q in qos_list)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+# ---------------------------------------------------------------------------- reading bags
+def is_bag_dir(path: pathlib.Path) -> bool:
+    return path.is_dir() and (path / 'metadata.yaml').is_file()
+
+
+def find_bags(args) -> tuple[list[pathlib.Path], list[str]]:
+    """Expand BAG_OR_DIR arguments to bag directories.
+
+    A bag directory (with metadata.yaml) is taken as is. Any other directory is searched
+    recursively for bag directories; sub-directories that look like an unfinished bag (a
+    .mcap/.db3 file but no metadata.yaml, e.g. left by a SIGKILL) are skipped with a warning.
+    Raises BagError for an argument that is neither.
+    """
+    bags: list[pathlib.Path] = []
+    warnings: list[str] = []
+    for arg in args:
+        path = pathlib.Path(arg)
+        if not path.exists():
+            raise BagError(f'{arg}: no such file or directory')
+        if is_bag_dir(path):
+            bags.append(path)
+            continue
+        if not path.is_dir():
+            raise BagError(f'{arg}: not a rosbag2 bag (expected a bag directory with '
+                           'metadata.yaml)')
+        found = sorted({p.parent for p in path.rglob('metadata.yaml')})
+        for sub in sorted(path.rglob('*')):
+            if sub.is_dir() and not is_bag_dir(sub) and (
+                    any(sub.glob('*.mcap')) or any(sub.glob('*.db3'))):
+                warnings.append(f'{sub}: skipped, no metadata.yaml (bag never closed, e.g. '
+                                'recorder killed with SIGKILL)')
+        if not found:
+            raise BagError(f'{arg}: no rosbag2 bag (metadata.yaml) in this directory')
+        bags.extend(found)
+    return bags, warnings
+
+
+def read_bag(path, topics=None):
+    """Read a whole bag: (messages, connections_by_topic, custom_data).
+
+    messages: list of (topic, msgtype, timestamp_ns, rawdata, decoded) in bag order.
+    Every rosbags / storage / YAML failure becomes a BagError with a one-line reason.
+    """
+    from rosbags.highlevel import AnyReader
+    path = pathlib.Path(path)
+    if not is_bag_dir(path):
+        raise BagError(f'{path}: not a rosbag2 bag (no metadata.yaml)')
+    try:
+        with AnyReader([path], default_typestore=build_typestore()) as reader:
+            conns = [c for c in reader.connections if topics is None or c.topic in topics]
+            out = []
+            for conn, stamp, raw in reader.messages(connections=conns):
+                out.append((conn.topic, conn.msgtype, stamp, bytes(raw),
+                            reader.deserialize(raw, conn.msgtype)))
+            custom = read_custom_data(path)
+            by_topic = {c.topic: c for c in reader.connections}
+            return out, by_topic, custom
+    except BagError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any failure of a bad bag is reported in one line
+        raise BagError(f'{path}: unreadable bag: {one_line(exc)}') from None
+
+
+def read_custom_data(path) -> dict:
+    """custom_data of a bag's metadata.yaml ({} if none)."""
+    from ruamel.yaml import YAML
+    meta = YAML(typ='safe').load((pathlib.Path(path) / 'metadata.yaml').read_text('utf-8'))
+    info = (meta or {}).get('rosbag2_bagfile_information') or {}
+    return dict(info.get('custom_data') or {})
+
+
+def one_line(exc: BaseException) -> str:
+    text = ' '.join(str(exc).split()) or type(exc).__name__
+    if len(text) > 300:
+        text = text[:297] + '...'
+    return f'{type(exc).__name__}: {text}'
+
+
+def fail(prog: str, message: str, code: int = 2) -> int:
+    print(f'{prog}: error: {message}', file=sys.stderr)
+    return code
