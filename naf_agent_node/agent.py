@@ -1,0 +1,671 @@
+"""NAF agent (Gu et al. 2016, as used by Abdi et al.): ROS-free, PyTorch, CPU, fast.
+
+Model: three MLPs of the state s -- mu(s) (reduced-slope logistic output), V(s) (linear
+output) and L(s) ((n^2+n)/2 outputs, lower-triangular, strictly positive diagonal) -- with
+Q(s, a) = V(s) - 1/2 ||L(s)^T (a - mu(s))||^2, i.e. P = L L^T is never formed.
+
+Speed: the three networks are fused layer by layer into ONE block-diagonal MLP (one matmul
+per layer for all three). Off-diagonal blocks start at zero and their gradients are masked
+to zero, so (with Adam, no weight decay) they stay exactly zero: mathematically it is three
+separate networks. Replay lives in one preallocated float32 tensor (one ``index_select`` per
+batch), acting runs mu's block in numpy on views of the parameters (no autograd, no torch
+dispatch), and an update does a single host read (loss, q, grad-norm) which is also the
+non-finite guard.
+
+Dual buffer replay: ``observe`` writes to the stream's episode buffer; ``end_episode`` moves
+it to the back buffer, the only one sampled. Several streams (simulators) can run at once,
+each with its own episode buffer and OU noise state.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import tempfile
+from collections import deque
+
+import numpy as np
+import torch
+
+from .config import AgentConfig, ConfigError
+
+CHECKPOINT_FORMAT = 'muscle_naf/naf_agent'
+CHECKPOINT_VERSION = 1
+
+
+class NonFiniteError(RuntimeError):
+    """A loss, gradient or action became NaN/inf. Raised before anything is applied."""
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be loaded (corrupt, foreign, unsafe or of other shapes)."""
+
+
+# ----------------------------------------------------------------------------------------
+# Network
+# ----------------------------------------------------------------------------------------
+class FusedNAFNet(torch.nn.Module):
+    """mu, V and L networks fused into one block-diagonal MLP.
+
+    Input: s (obs_dim) or, with ``l_input='as'``, [s, a] where only L's block sees a.
+    Output columns: [mu_pre (n) | V (1) | L diagonal pre (n) | L strictly-lower (n(n-1)/2)].
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: AgentConfig):
+        super().__init__()
+        n = act_dim
+        self.obs_dim, self.act_dim = obs_dim, n
+        self.l_input_action = cfg.l_input == 'as'
+        in_dim = obs_dim + (n if self.l_input_action else 0)
+        widths = list(zip(cfg.hidden_mu, cfg.hidden_v, cfg.hidden_l))
+        out_sizes = (n, 1, n + n * (n - 1) // 2)
+        # input rows visible per block: mu and V see s only; L sees s (and a if 'as')
+        in_rows = [(0, obs_dim), (0, obs_dim), (0, in_dim)]
+        self.weights = torch.nn.ParameterList()
+        self.biases = torch.nn.ParameterList()
+        masks = []
+        prev_sizes = None
+        for layer in range(len(widths) + 1):
+            sizes = widths[layer] if layer < len(widths) else out_sizes
+            rows_in = in_dim if prev_sizes is None else sum(prev_sizes)
+            cols = sum(sizes)
+            w = torch.zeros(rows_in, cols)
+            b = torch.zeros(cols)
+            mask = torch.zeros(rows_in, cols)
+            c0 = 0
+            r0 = 0
+            for k in range(3):
+                if prev_sizes is None:
+                    ra, rb = in_rows[k]
+                else:
+                    ra, rb = r0, r0 + prev_sizes[k]
+                    r0 = rb
+                fan_in = rb - ra
+                bound = 1.0 / math.sqrt(fan_in)
+                w[ra:rb, c0:c0 + sizes[k]].uniform_(-bound, bound)
+                b[c0:c0 + sizes[k]].uniform_(-bound, bound)
+                mask[ra:rb, c0:c0 + sizes[k]] = 1.0
+                c0 += sizes[k]
+            self.weights.append(torch.nn.Parameter(w))
+            self.biases.append(torch.nn.Parameter(b))
+            masks.append(mask)
+            prev_sizes = sizes
+        for i, m in enumerate(masks):
+            self.register_buffer(f'mask{i}', m, persistent=False)
+        self.hidden_sizes = widths
+        self.mu_cols = [w[0] for w in widths] + [n]
+
+    def masks(self):
+        return [getattr(self, f'mask{i}') for i in range(len(self.weights))]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        ws, bs = self.weights, self.biases
+        last = len(ws) - 1
+        for i in range(last):
+            x = torch.relu(torch.addmm(bs[i], x, ws[i]))
+        return torch.addmm(bs[last], x, ws[last])
+
+
+def _tril_helpers(n: int):
+    """Row/col one-hot maps for the strictly lower part of L (row-major (i, j), i > j)."""
+    pairs = [(i, j) for i in range(n) for j in range(i)]
+    rows = torch.tensor([p[0] for p in pairs], dtype=torch.long)
+    cols = torch.tensor([p[1] for p in pairs], dtype=torch.long)
+    scatter = torch.zeros(len(pairs), n)
+    if pairs:
+        scatter[torch.arange(len(pairs)), cols] = 1.0
+    return rows, cols, scatter
+
+
+# ----------------------------------------------------------------------------------------
+# Curriculum on the success threshold d_thres
+# ----------------------------------------------------------------------------------------
+class ThresholdCurriculum:
+    """Tracks recent successes; shrinks the threshold when the success rate is high.
+
+    The agent only decides: whoever runs the env reads ``agent.success_threshold`` and applies
+    it (the trainer does it after every episode; the ROS node would set a sim parameter).
+    """
+
+    def __init__(self, cfg: AgentConfig):
+        self.enabled = cfg.curriculum
+        self.cfg = cfg
+        self.threshold: float | None = (cfg.curriculum_initial_threshold
+                                        if cfg.curriculum and cfg.curriculum_initial_threshold > 0
+                                        else None)
+        self.window: deque[bool] = deque(maxlen=cfg.curriculum_window)
+        self.changes = 0
+
+    def record(self, success: bool) -> bool:
+        """Feed one episode outcome; returns True when the threshold changed."""
+        if not self.enabled or self.threshold is None:
+            return False
+        self.window.append(bool(success))
+        c = self.cfg
+        if len(self.window) == c.curriculum_window and \
+                sum(self.window) >= c.curriculum_success_rate * c.curriculum_window:
+            new = max(self.threshold * c.curriculum_factor, c.curriculum_min_threshold)
+            self.window.clear()
+            if new < self.threshold:
+                self.threshold = new
+                self.changes += 1
+                return True
+        return False
+
+    def state(self) -> dict:
+        return {'threshold': self.threshold, 'window': [int(x) for x in self.window],
+                'changes': self.changes}
+
+    def load(self, st: dict):
+        self.threshold = st.get('threshold')
+        self.window = deque((bool(x) for x in st.get('window', [])), maxlen=self.cfg.curriculum_window)
+        self.changes = int(st.get('changes', 0))
+
+
+# ----------------------------------------------------------------------------------------
+# Agent
+# ----------------------------------------------------------------------------------------
+class _Stream:
+    __slots__ = ('buf', 'length', 'noise', 'spilled')
+
+    def __init__(self, cap: int, width: int, act_dim: int):
+        self.buf = np.zeros((cap, width), dtype=np.float32)
+        self.length = 0
+        self.noise = np.zeros(act_dim, dtype=np.float64)
+        self.spilled = 0
+
+
+class NAFAgent:
+    """NAF learner. See module docstring; the public API is the issue-4 contract."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: AgentConfig | None = None,
+                 seed: int = 0, action_low=0.0, action_high=1.0):
+        cfg = (config or AgentConfig()).validate()
+        self.config = cfg
+        self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
+        if self.obs_dim < 1 or self.act_dim < 1:
+            raise ConfigError(f'obs_dim={obs_dim}, act_dim={act_dim}: both must be >= 1')
+        self.seed = int(seed)
+        torch.set_num_threads(cfg.num_threads)
+        n, d = self.act_dim, self.obs_dim
+        low = np.broadcast_to(np.asarray(action_low, dtype=np.float32), (n,)).copy()
+        high = np.broadcast_to(np.asarray(action_high, dtype=np.float32), (n,)).copy()
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(high > low)):
+            raise ConfigError('action bounds must be finite with high > low')
+        self.action_low, self.action_high = low, high
+        self._scale = (high - low).astype(np.float64)
+        self._scale_t = torch.from_numpy(high - low)
+        self._low_t = torch.from_numpy(low.copy())
+        self._unit_bounds = bool(np.all(low == 0.0) and np.all(high == 1.0))
+
+        torch.manual_seed(self.seed)
+        self.net = FusedNAFNet(d, n, cfg)
+        self.target = FusedNAFNet(d, n, cfg)
+        self.target.load_state_dict(self.net.state_dict())
+        for p in self.target.parameters():
+            p.requires_grad_(False)
+        self.optim = self._make_optim()
+        self._bind_optim_state()
+        self._rng = np.random.default_rng(self.seed)                        # OU noise
+        self._srng = np.random.default_rng(np.random.SeedSequence([self.seed, 1]))  # sampling
+        self._found_inf = torch.zeros(1)
+        self._one = torch.ones(1)
+
+        self._rows, _, self._scatter = _tril_helpers(n)
+        # replay: [s | a | r | not_done | s'] float32, one row per transition
+        self._w = 2 * d + n + 2
+        self._col_a, self._col_r, self._col_nd, self._col_s2 = d, d + n, d + n + 1, d + n + 2
+        self.buffer = torch.zeros(cfg.buffer_capacity, self._w)
+        self._buf_np = self.buffer.numpy()
+        self.buffer_size = 0
+        self._buf_pos = 0
+        self.streams: dict[int, _Stream] = {}
+
+        self.total_steps = 0
+        self.episodes = 0
+        self.updates = 0
+        self.curriculum = ThresholdCurriculum(cfg)
+        self._refresh_views()
+
+    # -------------------------------------------------------------- helpers
+    def _make_optim(self):
+        """torch.optim.Adam (for its state_dict format) stepped through the fused kernel.
+
+        ``Adam.step`` costs ~150 us of Python per call here; the same fused kernel called
+        directly costs ~30 us. The state tensors are the optimiser's own, so
+        ``optim.state_dict()`` / ``load_state_dict`` keep working.
+        """
+        params = list(self.net.parameters())
+        opt = torch.optim.Adam(params, lr=self.config.lr, eps=self.config.adam_eps, fused=True)
+        for p in params:
+            opt.state[p] = {'step': torch.tensor(0.0, dtype=torch.float32),
+                            'exp_avg': torch.zeros_like(p, memory_format=torch.preserve_format),
+                            'exp_avg_sq': torch.zeros_like(p, memory_format=torch.preserve_format)}
+        return opt
+
+    def _bind_optim_state(self):
+        params = list(self.net.parameters())
+        st = [self.optim.state[p] for p in params]
+        self._params = params
+        self._exp_avgs = [x['exp_avg'] for x in st]
+        self._exp_avg_sqs = [x['exp_avg_sq'] for x in st]
+        self._steps = [x['step'] for x in st]
+        g = self.optim.param_groups[0]
+        self._betas = tuple(g['betas'])
+        masked = [(w, m) for w, m in zip(self.net.weights, self.net.masks()) if not bool(m.all())]
+        self._masked_w = [w for w, _ in masked]
+        self._masks = [m for _, m in masked]
+
+    def _refresh_views(self):
+        """numpy views (shared memory) of mu's block, for allocation-free acting."""
+        cols = self.net.mu_cols
+        views = []
+        for i, (w, b) in enumerate(zip(self.net.weights, self.net.biases)):
+            wn, bn = w.detach().numpy(), b.detach().numpy()
+            r = self.obs_dim if i == 0 else cols[i - 1]
+            views.append((wn[:r, :cols[i]], bn[:cols[i]]))
+        self._mu_views = views
+        # V block of the TARGET net (rows: s only, also with l_input='as')
+        hm = [w[0] for w in self.net.hidden_sizes]
+        hv = [w[1] for w in self.net.hidden_sizes]
+        n = self.act_dim
+        tv = []
+        for i, (w, b) in enumerate(zip(self.target.weights, self.target.biases)):
+            wn, bn = w.detach().numpy(), b.detach().numpy()
+            if i == 0:
+                r = slice(0, self.obs_dim)
+            else:
+                r = slice(hm[i - 1], hm[i - 1] + hv[i - 1])
+            c = slice(hm[i], hm[i] + hv[i]) if i < len(hm) else slice(n, n + 1)
+            tv.append((wn[r, c], bn[c]))
+        self._tv_views = tv
+
+    def _stream(self, stream: int) -> _Stream:
+        s = self.streams.get(stream)
+        if s is None:
+            s = self.streams[stream] = _Stream(self.config.episode_buffer_capacity, self._w,
+                                               self.act_dim)
+        return s
+
+    @property
+    def success_threshold(self) -> float | None:
+        """Curriculum threshold (env units) the env should use; None = leave the env alone."""
+        return self.curriculum.threshold
+
+    def set_success_threshold(self, value: float | None):
+        """Start the curriculum from the env's own threshold (trainer calls it once)."""
+        if self.curriculum.enabled and value is not None and self.curriculum.threshold is None:
+            self.curriculum.threshold = float(value)
+
+    def sigma(self, step: int | None = None) -> float:
+        """OU sigma, annealed linearly from ou_sigma_start to ou_sigma_end over ou_anneal_steps."""
+        c = self.config
+        t = self.total_steps if step is None else step
+        frac = min(1.0, max(0.0, t / c.ou_anneal_steps))
+        return c.ou_sigma_start + (c.ou_sigma_end - c.ou_sigma_start) * frac
+
+    # -------------------------------------------------------------- acting
+    def mu(self, obs) -> np.ndarray:
+        """Greedy action mu(s) (float64, in [low, high]) computed in numpy."""
+        x = np.asarray(obs, dtype=np.float32).reshape(-1)
+        views = self._mu_views
+        for w, b in views[:-1]:
+            x = x @ w
+            x += b
+            np.maximum(x, 0.0, out=x)
+        w, b = views[-1]
+        z = (x @ w + b).astype(np.float64)
+        return self.action_low + self._scale / (1.0 + np.exp(-self.config.mu_slope * z))
+
+    def act(self, obs, explore: bool, stream: int = 0) -> np.ndarray:
+        if np.shape(obs)[-1:] != (self.obs_dim,):
+            raise ValueError(f'obs of shape {np.shape(obs)}, expected ({self.obs_dim},)')
+        a = self.mu(obs)
+        if explore:
+            c = self.config
+            st = self._stream(stream)
+            x = st.noise
+            x += c.ou_theta * (c.ou_mu - x) * c.ou_dt + \
+                self.sigma() * math.sqrt(c.ou_dt) * self._rng.standard_normal(self.act_dim)
+            a = a + x * self._scale
+        if not np.all(np.isfinite(a)):
+            raise NonFiniteError(f'non-finite action {a} at step {self.total_steps} '
+                                 f'(obs {np.asarray(obs).tolist()})')
+        return np.clip(a, self.action_low, self.action_high).astype(np.float32)
+
+    # -------------------------------------------------------------- experience
+    def observe(self, obs, action, reward, next_obs, terminal: bool, stream: int = 0):
+        st = self._stream(stream)
+        if st.length == st.buf.shape[0]:
+            # running episode longer than the episode buffer: spill its oldest half to the
+            # back buffer (documented limitation; counted in st.spilled)
+            half = st.length // 2 or 1
+            self._push(st.buf[:half])
+            st.buf[:st.length - half] = st.buf[half:st.length]
+            st.length -= half
+            st.spilled += half
+        row = st.buf[st.length]
+        d, n = self.obs_dim, self.act_dim
+        row[:d] = obs
+        row[d:d + n] = action
+        row[d + n] = reward
+        row[d + n + 1] = 0.0 if terminal else 1.0
+        row[d + n + 2:] = next_obs
+        st.length += 1
+        self.total_steps += 1
+
+    def _push(self, rows: np.ndarray):
+        k = rows.shape[0]
+        cap = self.buffer.shape[0]
+        if k >= cap:
+            rows, k = rows[-cap:], cap
+        p = self._buf_pos
+        first = min(k, cap - p)
+        self._buf_np[p:p + first] = rows[:first]
+        if first < k:
+            self._buf_np[:k - first] = rows[first:]
+        self._buf_pos = (p + k) % cap
+        self.buffer_size = min(cap, self.buffer_size + k)
+
+    def end_episode(self, stream: int = 0, success: bool | None = None):
+        st = self._stream(stream)
+        if st.length:
+            self._push(st.buf[:st.length])
+        st.length = 0
+        st.noise[:] = self.config.ou_mu
+        self.episodes += 1
+        if self.config.target_update == 'episode':
+            self.hard_update_target()
+        if success is not None:
+            self.curriculum.record(success)
+
+    def discard_episode(self, stream: int = 0):
+        st = self._stream(stream)
+        st.length = 0
+        st.noise[:] = self.config.ou_mu
+
+    def episode_length(self, stream: int = 0) -> int:
+        s = self.streams.get(stream)
+        return 0 if s is None else s.length
+
+    # -------------------------------------------------------------- learning
+    def hard_update_target(self):
+        with torch.no_grad():
+            for pt, p in zip(self.target.parameters(), self.net.parameters()):
+                pt.copy_(p)
+
+    def q_terms(self, s: torch.Tensor, a: torch.Tensor):
+        """(q, v, mu, adv) for batches s (B, obs_dim), a (B, act_dim); differentiable."""
+        c = self.config
+        n = self.act_dim
+        x = torch.cat([s, a], 1) if self.net.l_input_action else s
+        out = self.net(x)
+        mu = torch.sigmoid(out[:, :n] * c.mu_slope)
+        if not self._unit_bounds:
+            mu = mu * self._scale_t + self._low_t
+            a = (a - self._low_t) / self._scale_t
+            mu_n = (mu - self._low_t) / self._scale_t
+        else:
+            mu_n = mu
+        v = out[:, n]
+        if c.v_output_relu:
+            v = torch.relu(v)
+        diag, off = self._l_parts(out)
+        dlt = a - mu_n
+        y = dlt * diag
+        if off is not None:
+            y = torch.addmm(y, dlt[:, self._rows] * off, self._scatter)
+        adv = y.square().sum(1) * -0.5
+        return v + adv, v, mu, adv
+
+    def _l_parts(self, out):
+        c, n = self.config, self.act_dim
+        raw = out[:, n + 1:]
+        if c.l_preact_clip > 0:
+            raw = raw.clamp(-c.l_preact_clip, c.l_preact_clip)
+        dpre = raw[:, :n]
+        diag = (torch.nn.functional.softplus(dpre) if c.l_diag == 'softplus' else torch.exp(dpre)) \
+            + c.l_diag_eps
+        off = raw[:, n:] if n > 1 else None
+        return diag, off
+
+    def l_matrix(self, s: torch.Tensor, a: torch.Tensor | None = None) -> torch.Tensor:
+        """Explicit L(s) (B, n, n), for tests and inspection (training never forms it)."""
+        n = self.act_dim
+        with torch.no_grad():
+            if self.net.l_input_action:
+                a = torch.zeros(s.shape[0], n) if a is None else a
+                out = self.net(torch.cat([s, a], 1))
+            else:
+                out = self.net(s)
+            diag, off = self._l_parts(out)
+            L = torch.diag_embed(diag)
+            if off is not None:
+                rows, cols, _ = _tril_helpers(n)
+                L[:, rows, cols] = off
+        return L
+
+    def ready(self) -> bool:
+        c = self.config
+        return self.total_steps >= c.warmup_steps and self.buffer_size >= c.batch_size
+
+    def target_v(self, s2: np.ndarray) -> np.ndarray:
+        """V'(s') in numpy on views of the target net's V block (no torch dispatch)."""
+        x = s2
+        views = self._tv_views
+        for w, b in views[:-1]:
+            x = x @ w
+            x += b
+            np.maximum(x, 0.0, out=x)
+        w, b = views[-1]
+        v = (x @ w)[:, 0] + b[0]
+        if self.config.v_output_relu:
+            np.maximum(v, 0.0, out=v)
+        return v
+
+    def update(self) -> dict | None:
+        """One gradient step on a batch from the back buffer; None while warming up."""
+        if not self.ready():
+            return None
+        c = self.config
+        d, n = self.obs_dim, self.act_dim
+        idx = self._srng.integers(0, self.buffer_size, c.batch_size)
+        b = self._buf_np[idx]
+        y = b[:, d + n] + np.float32(c.gamma) * b[:, d + n + 1] * self.target_v(b[:, d + n + 2:])
+        bt = torch.from_numpy(b)
+        q, _, _, _ = self.q_terms(bt[:, :d], bt[:, d:d + n])
+        yt = torch.from_numpy(y)
+        if c.loss == 'mse':
+            loss = torch.nn.functional.mse_loss(q, yt)
+        else:
+            loss = torch.nn.functional.huber_loss(q, yt, delta=c.huber_delta)
+        return self._apply(loss, q)
+
+    def _apply(self, loss: torch.Tensor, q: torch.Tensor) -> dict:
+        """Backward, non-finite guard, optional clipping, fused Adam, target update."""
+        c = self.config
+        params = self._params
+        for p in params:
+            p.grad = None
+        loss.backward()
+        grads = [p.grad for p in params]
+        if self._masks:   # keep the fused networks separate: zero cross-block gradients
+            torch._foreach_mul_([w.grad for w in self._masked_w], self._masks)
+        found = self._found_inf
+        found.zero_()
+        torch._amp_foreach_non_finite_check_and_unscale_(grads, found, self._one)
+        if c.grad_clip > 0:
+            gnorm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+            stats = torch.stack([loss.detach(), q.detach().mean(), found[0], gnorm]).tolist()
+        else:
+            stats = torch.stack([loss.detach(), q.detach().mean(), found[0]]).tolist()
+        if stats[2] != 0 or not (math.isfinite(stats[0]) and math.isfinite(stats[1])):
+            for p in params:
+                p.grad = None
+            raise NonFiniteError(f'non-finite update at step {self.total_steps} '
+                                 f'(update {self.updates}): loss={stats[0]}, mean q={stats[1]}, '
+                                 f'non-finite gradients={bool(stats[2])}; weights left unchanged')
+        out = {'loss': stats[0], 'q': stats[1]}
+        if c.grad_clip > 0:
+            out['grad_norm'] = stats[3]
+            if stats[3] > c.grad_clip:
+                torch._foreach_mul_(grads, c.grad_clip / (stats[3] + 1e-6))
+        torch._foreach_add_(self._steps, 1)
+        torch._fused_adam_(params, grads, self._exp_avgs, self._exp_avg_sqs, [], self._steps,
+                           amsgrad=False, lr=c.lr, beta1=self._betas[0], beta2=self._betas[1],
+                           weight_decay=0.0, eps=c.adam_eps, maximize=False,
+                           grad_scale=None, found_inf=None)
+        self.updates += 1
+        if c.target_update == 'steps':
+            if self.updates % c.target_update_interval == 0:
+                self.hard_update_target()
+        elif c.target_update == 'soft':
+            with torch.no_grad():
+                torch._foreach_lerp_(list(self.target.parameters()), params, c.tau)
+        return out
+
+    # -------------------------------------------------------------- checkpoints
+    def state_dict(self, include_buffer: bool | None = None) -> dict:
+        inc = self.config.checkpoint_buffer if include_buffer is None else include_buffer
+        stream_ids = sorted(self.streams)
+        noise = torch.tensor(np.stack([self.streams[i].noise for i in stream_ids])) \
+            if stream_ids else torch.zeros(0, self.act_dim, dtype=torch.float64)
+        st = {
+            'format': CHECKPOINT_FORMAT,
+            'version': CHECKPOINT_VERSION,
+            'obs_dim': self.obs_dim,
+            'act_dim': self.act_dim,
+            'seed': self.seed,
+            'action_low': torch.from_numpy(self.action_low.copy()),
+            'action_high': torch.from_numpy(self.action_high.copy()),
+            'config_json': self.config.to_json(),
+            'net': self.net.state_dict(),
+            'target': self.target.state_dict(),
+            'optim': self.optim.state_dict(),
+            'counters': {'total_steps': self.total_steps, 'episodes': self.episodes,
+                         'updates': self.updates},
+            'noise_streams': stream_ids,
+            'noise': noise,
+            'np_rng_json': json.dumps(self._rng.bit_generator.state),
+            'sample_rng_json': json.dumps(self._srng.bit_generator.state),
+            'curriculum_json': json.dumps(self.curriculum.state()),
+            'buffer_size': self.buffer_size if inc else 0,
+            'buffer_pos': self._buf_pos if inc else 0,
+        }
+        if inc:
+            st['buffer'] = self.buffer[:self.buffer_size].clone()
+        return st
+
+    def save(self, path) -> pathlib.Path:
+        """Atomic write (temp file in the same folder + os.replace)."""
+        path = pathlib.Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
+        try:
+            with os.fdopen(fd, 'wb') as f:
+                torch.save(self.state_dict(), f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+            raise
+        return path
+
+    @staticmethod
+    def read_checkpoint(path) -> dict:
+        path = pathlib.Path(path)
+        if not path.is_file():
+            raise CheckpointError(f'{path}: no such checkpoint file')
+        try:
+            st = torch.load(path, map_location='cpu', weights_only=True)
+        except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad checkpoint
+            first = str(e).strip().splitlines()[0] if str(e).strip() else ''
+            raise CheckpointError(f'{path}: not a loadable NAF checkpoint (refused by the safe '
+                                  f'loader: {type(e).__name__}: {first[:200]})') from None
+        if not isinstance(st, dict) or st.get('format') != CHECKPOINT_FORMAT:
+            raise CheckpointError(f'{path}: not a muscle_naf NAF agent checkpoint')
+        if st.get('version') != CHECKPOINT_VERSION:
+            raise CheckpointError(f'{path}: checkpoint version {st.get("version")!r}, '
+                                  f'this code reads {CHECKPOINT_VERSION}')
+        missing = [k for k in ('obs_dim', 'act_dim', 'config_json', 'net', 'target', 'optim',
+                               'counters') if k not in st]
+        if missing:
+            raise CheckpointError(f'{path}: checkpoint lacks {", ".join(missing)}')
+        return st
+
+    @classmethod
+    def load(cls, path, config: AgentConfig | None = None) -> 'NAFAgent':
+        """New agent from a checkpoint (its own stored config unless one is given)."""
+        st = cls.read_checkpoint(path)
+        try:
+            cfg = config or AgentConfig.from_json(st['config_json'])
+        except ConfigError as e:
+            raise CheckpointError(f'{path}: stored config unusable: {e}') from None
+        agent = cls(int(st['obs_dim']), int(st['act_dim']), cfg, seed=int(st.get('seed', 0)),
+                    action_low=np.asarray(st['action_low']), action_high=np.asarray(st['action_high']))
+        agent._load_state_dict(st, path)
+        return agent
+
+    def load_state(self, path):
+        """Restore this agent in place (shapes must match)."""
+        self._load_state_dict(self.read_checkpoint(path), path)
+
+    def _load_state_dict(self, st: dict, path):
+        if (int(st['obs_dim']), int(st['act_dim'])) != (self.obs_dim, self.act_dim):
+            raise CheckpointError(f'{path}: checkpoint is for obs_dim={st["obs_dim"]}, '
+                                  f'act_dim={st["act_dim"]}; this agent has obs_dim={self.obs_dim}, '
+                                  f'act_dim={self.act_dim}')
+        try:
+            self.net.load_state_dict(st['net'])
+            self.target.load_state_dict(st['target'])
+            self.optim.load_state_dict(st['optim'])
+            for m, w in zip(self.net.masks(), self.net.weights):
+                if bool((w.detach()[m == 0] != 0).any()):
+                    raise CheckpointError(f'{path}: network weights do not have this '
+                                          f'configuration\'s block structure (different config?)')
+            c = st['counters']
+            self.total_steps, self.episodes, self.updates = (int(c['total_steps']),
+                                                             int(c['episodes']), int(c['updates']))
+            if 'np_rng_json' in st:
+                self._rng.bit_generator.state = json.loads(st['np_rng_json'])
+            if 'sample_rng_json' in st:
+                self._srng.bit_generator.state = json.loads(st['sample_rng_json'])
+            self.streams.clear()
+            noise = st.get('noise')
+            for k, sid in enumerate(st.get('noise_streams', [])):
+                self._stream(int(sid)).noise[:] = noise[k].numpy()
+            if 'curriculum_json' in st:
+                self.curriculum.load(json.loads(st['curriculum_json']))
+            size = int(st.get('buffer_size', 0))
+            self.buffer.zero_()
+            self.buffer_size, self._buf_pos = 0, 0
+            if size and 'buffer' in st:
+                buf = st['buffer']
+                if buf.shape[1] != self._w:
+                    raise CheckpointError(f'{path}: replay rows of width {buf.shape[1]}, '
+                                          f'expected {self._w}')
+                self._push(buf.numpy())
+                if self.buffer_size == self.buffer.shape[0]:
+                    self._buf_pos = int(st.get('buffer_pos', 0)) % self.buffer.shape[0]
+        except CheckpointError:
+            raise
+        except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise CheckpointError(f'{path}: checkpoint does not fit this agent: {first[:300]}'
+                                  ) from None
+        self._bind_optim_state()
+        self._refresh_views()
+
+
+__all__ = ['NAFAgent', 'NonFiniteError', 'CheckpointError', 'FusedNAFNet', 'AgentConfig',
+           'ThresholdCurriculum']
+
+
+def agent_config_dict(agent: NAFAgent) -> dict:
+    return dataclasses.asdict(agent.config)
