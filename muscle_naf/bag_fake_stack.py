@@ -63,6 +63,10 @@ def main(argv=None) -> int:
     parser.add_argument('--first-episode', type=int, default=0)
     parser.add_argument('--wait-subscribers', type=float, default=10.0,
                         help='wait up to this many s for a subscriber on every topic')
+    parser.add_argument('--subscribers', type=int, default=1,
+                        help='number of subscribers per topic to wait for')
+    parser.add_argument('--status-file', default='',
+                        help='write PAUSED / PUBLISHED lines (JSON counts) to this file too')
     parser.add_argument('--pause-at', default='',
                         help='E:K - after step K of episode E print PAUSED and wait '
                              'for a signal')
@@ -119,12 +123,21 @@ def main(argv=None) -> int:
         if log:
             log.write(json.dumps({'topic': name, 'episode': e, 'step': k, 'stamp': ns}) + '\n')
 
+    def status(word):
+        line = f'{word} {json.dumps(counts)}'
+        print(line, flush=True)
+        if log:
+            log.flush()
+        if args.status_file:
+            with open(args.status_file, 'a', encoding='utf-8') as f:
+                f.write(line + '\n')
+
     def pt(xyz):
         return Point(x=xyz[0], y=xyz[1], z=xyz[2])
 
     deadline = time.monotonic() + args.wait_subscribers
     while time.monotonic() < deadline and not stop['flag']:
-        if all(p.get_subscription_count() > 0 for p in pubs.values()):
+        if all(p.get_subscription_count() >= args.subscribers for p in pubs.values()):
             break
         time.sleep(0.02)
 
@@ -178,7 +191,7 @@ def main(argv=None) -> int:
                 publish('excitation_array', arr, ns, e, k)
                 total_steps += 1
             if pause == (e, k):
-                print('PAUSED', json.dumps(counts), flush=True)
+                status('PAUSED')
                 while not stop['flag']:
                     time.sleep(0.05)
             time.sleep(args.period)
@@ -198,7 +211,7 @@ def main(argv=None) -> int:
     end = time.monotonic() + args.linger
     while time.monotonic() < end and not stop['flag']:
         time.sleep(0.05)
-    print('PUBLISHED', json.dumps(counts), flush=True)
+    status('PUBLISHED')
     if log:
         log.close()
     node.destroy_node()

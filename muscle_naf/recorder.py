@@ -7,6 +7,7 @@ See docs/RECORDING.md for the episode attribution rules, late-join and loss figu
 """
 from __future__ import annotations
 
+import bisect
 import datetime
 import pathlib
 import signal
@@ -122,9 +123,11 @@ class EpisodeRecorder(Node):
         self.closed = []        # (path, count) of closed bags
         self.pending = []       # untagged messages before the first episode
         self.current_episode = None  # from step_feedback
+        self.episode_starts = []     # (receive stamp, episode) of each episode's first feedback
         self.last_episode = None     # from any episode-tagged message
         self.summarized: set[int] = set()
         self.callbacks = 0
+        self.last_callback = {}  # resolved topic -> monotonic time of its last callback
         self.stop_stamp = None  # set by the signal handler (time.time_ns())
         self.after_stop = set()
 
@@ -247,6 +250,7 @@ class EpisodeRecorder(Node):
     def _on_message(self, topic, data, info):
         stamp = info.get('received_timestamp') or time.time_ns()
         self.callbacks += 1
+        self.last_callback[topic] = time.monotonic()
         self.received[topic] += 1
         if self.stop_stamp is not None and stamp > self.stop_stamp:
             self.after_stop.add(topic)
@@ -260,10 +264,21 @@ class EpisodeRecorder(Node):
             episode = int(msg.episode)
             self.last_episode = episode
             if type_name.endswith('/StepFeedback'):
+                if episode != self.current_episode:
+                    # Untagged topics are attributed by receive time to the episode whose
+                    # first step_feedback was received before them (executor order can
+                    # differ from arrival order when several readers are ready at once).
+                    self.episode_starts.append((stamp, episode))
+                    self.episode_starts.sort()
+                    del self.episode_starts[:-64]
                 self.current_episode = episode
         else:
-            episode = self.current_episode if self.current_episode is not None \
-                else self.last_episode
+            i = bisect.bisect_right(self.episode_starts, (stamp, 2**32))
+            if i:
+                episode = self.episode_starts[i - 1][1]
+            else:  # before the first episode start (or no step_feedback recorded at all)
+                episode = self.last_episode if not self.episode_starts else \
+                    self.episode_starts[0][1]
         if episode is None:  # nothing says which episode yet: keep for the first bag
             if len(self.pending) < PENDING_LIMIT:
                 self.pending.append((topic, stamp, data))
@@ -307,20 +322,18 @@ class EpisodeRecorder(Node):
     def drain(self, executor, max_seconds=2.0, idle_seconds=0.1):
         """After a stop signal: take what the middleware already holds, then return.
 
-        Ends when no callback ran for idle_seconds, or every subscription delivered a
-        message received after the signal, or after max_seconds.
+        A topic is done when it delivered a message received after the signal (its reader
+        queue is ordered, so everything received before was taken) or has been quiet for
+        idle_seconds; returns when every topic is done, or after max_seconds.
         """
-        deadline = time.monotonic() + max_seconds
-        idle_since = time.monotonic()
+        start = time.monotonic()
+        deadline = start + max_seconds
         while time.monotonic() < deadline:
-            before = self.callbacks
-            executor.spin_once(timeout_sec=0.02)
+            executor.spin_once(timeout_sec=0.01)
             now = time.monotonic()
-            if self.callbacks != before:
-                idle_since = now
-            elif now - idle_since >= idle_seconds:
-                return
-            if self.subs and set(self.subs) <= self.after_stop:
+            if all(t in self.after_stop or
+                   now - max(self.last_callback.get(t, 0.0), start) >= idle_seconds
+                   for t in self.subs):
                 return
 
 
