@@ -1,0 +1,51 @@
+# NAF agent hyper-parameters: ONE set for every environment (the paper did the same).
+# Read by `python -m naf_agent_node.train` and by the ROS agent node (naf_agent_node).
+# Sections are for reading only: they are flattened, so every key is unique across them.
+# Override from the command line: --set key=value (e.g. --set lr=0.001 --set hidden_mu=[64,64]).
+# Unknown keys, wrong types or out-of-range values are refused with a one-line message.
+network:
+  hidden_mu: [32, 32]       # mu(s): 2 hidden ReLU layers (paper; >2 layers did not converge)
+  hidden_v: [32, 32]        # V(s)
+  hidden_l: [32, 32]        # L(s); all three need the same number of layers (fused)
+  mu_slope: 0.1             # m of the reduced-slope logistic 1/(1+exp(-m x)) on mu's output
+  l_input: s                # s (paper/NAF) | as (original code fed [a, s] to L)
+  v_output_relu: false      # original code's ReLU on V's output (V >= 0; rewards reach -1)
+  l_diag: softplus          # softplus | exp : strictly positive diagonal of L (+ l_diag_eps)
+  l_diag_eps: 1.0e-4
+  l_preact_clip: 0.0        # clamp L's raw outputs to [-c, c] (0 = off)
+learning:
+  lr: 0.01                  # Adam (paper)
+  adam_eps: 1.0e-8
+  gamma: 0.99               # (paper)
+  batch_size: 32
+  warmup_steps: 200
+  loss: mse                 # mse | huber
+  huber_delta: 1.0
+  grad_clip: 0.0            # max global gradient norm, 0 = off
+  updates_per_step: 1
+replay:                     # dual buffer: episode buffer -> back buffer at episode end
+  buffer_capacity: 50000
+  episode_buffer_capacity: 5000
+target:
+  target_update: episode    # episode (hard V' <- V at each episode end) | steps | soft
+  target_update_interval: 1000  # 'steps': gradient updates between hard copies
+  tau: 0.005                # 'soft'
+exploration:                # Ornstein-Uhlenbeck noise on mu's output, reset every episode
+  ou_theta: 0.35
+  ou_mu: 0.0
+  ou_sigma_start: 0.35
+  ou_sigma_end: 0.05
+  ou_anneal_steps: 100000   # linear annealing of sigma over this many env steps
+  ou_dt: 0.1
+curriculum:                 # d_thres curriculum (paper's discussion): the env applies it
+  curriculum: false
+  curriculum_initial_threshold: 0.0   # 0 = start from the env's own threshold
+  curriculum_window: 100
+  curriculum_success_rate: 0.9
+  curriculum_factor: 0.8
+  curriculum_min_threshold: 0.0
+run:
+  checkpoint_interval: 10000
+  checkpoint_buffer: true   # store the back buffer in checkpoints (exact resume)
+  num_threads: 1
+  log_interval: 250

@@ -1,0 +1,178 @@
+"""Evaluation of a policy on a Gymnasium env: final-distance statistics, out-of-domain test.
+
+No ROS, no torch required here: a policy is any ``obs -> action`` callable (``NAFAgent`` is
+wrapped with noise off). Distances come from ``info['distance']`` (the env's unit; ours: m);
+envs without it fall back to ``-reward`` of the last step only for the summary's sake.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+
+def summarize_final_distances(distances, threshold: float | None = None) -> dict:
+    """rmse, mean, median, p95, max, success_rate (distance <= threshold) and n."""
+    d = np.asarray(list(distances), dtype=np.float64).reshape(-1)
+    n = int(d.size)
+    if n == 0:
+        nan = float('nan')
+        return {'n': 0, 'rmse': nan, 'mean': nan, 'median': nan, 'p95': nan, 'max': nan,
+                'success_rate': nan}
+    out = {
+        'n': n,
+        'rmse': float(math.sqrt(np.mean(d ** 2))),
+        'mean': float(np.mean(d)),
+        'median': float(np.median(d)),
+        'p95': float(np.percentile(d, 95)),
+        'max': float(np.max(d)),
+    }
+    out['success_rate'] = float(np.mean(d <= threshold)) if threshold is not None else float('nan')
+    return out
+
+
+@dataclass
+class EvalResult:
+    final_distances: list = field(default_factory=list)
+    successes: list = field(default_factory=list)     # env's own info['success'] at the end
+    returns: list = field(default_factory=list)
+    lengths: list = field(default_factory=list)
+    targets: list = field(default_factory=list)
+    trajectories: list = field(default_factory=list)  # list of (T, 3) point-mass paths
+    extra: dict = field(default_factory=dict)
+
+    def summary(self, threshold: float | None = None) -> dict:
+        s = summarize_final_distances(self.final_distances, threshold)
+        if self.successes:
+            s['env_success_rate'] = float(np.mean(self.successes))
+        if self.returns:
+            s['mean_return'] = float(np.mean(self.returns))
+            s['mean_length'] = float(np.mean(self.lengths))
+        return s
+
+
+def agent_policy(agent) -> Callable:
+    """Greedy (noise-off) policy of a NAFAgent."""
+    return lambda obs: agent.act(obs, explore=False)
+
+
+def random_policy(action_space, seed: int = 0) -> Callable:
+    rng = np.random.default_rng(seed)
+    lo, hi = action_space.low, action_space.high
+    return lambda obs: rng.uniform(lo, hi).astype(action_space.dtype)
+
+
+def run_episodes(env, policy: Callable, episodes: int, seed: int | None = 0,
+                 keep_trajectories: int = 0, reset_options: Callable[[int], dict] | None = None
+                 ) -> EvalResult:
+    """Run ``episodes`` full episodes with ``policy``; keep the first few trajectories."""
+    res = EvalResult()
+    for ep in range(episodes):
+        opts = reset_options(ep) if reset_options is not None else None
+        obs, info = env.reset(seed=(None if seed is None else seed + ep), options=opts)
+        res.targets.append(np.asarray(obs, dtype=np.float64)[:3].tolist())
+        traj = [list(info['point_mass'])] if (ep < keep_trajectories and 'point_mass' in info) else None
+        ret, steps, last = 0.0, 0, info
+        while True:
+            obs, r, term, trunc, last = env.step(policy(obs))
+            ret += float(r)
+            steps += 1
+            if traj is not None and 'point_mass' in last:
+                traj.append(list(last['point_mass']))
+            if term or trunc:
+                break
+        res.final_distances.append(float(last['distance']) if 'distance' in last else float(-r))
+        if 'success' in last:
+            res.successes.append(bool(last['success']))
+        res.returns.append(ret)
+        res.lengths.append(steps)
+        if traj is not None:
+            res.trajectories.append(np.asarray(traj))
+    return res
+
+
+def evaluate_agent(agent, env, episodes: int = 500, seed: int = 10_000, keep_trajectories: int = 5
+                   ) -> EvalResult:
+    """N test episodes with noise off (seeds seed, seed+1, ...: disjoint from training's)."""
+    return run_episodes(env, agent_policy(agent), episodes, seed=seed,
+                        keep_trajectories=keep_trajectories)
+
+
+def _closest_reachable_fn(env):
+    """closest_reachable(point) for this env (muscle_sim_node.domain), or None."""
+    try:
+        from muscle_sim_node import domain  # type: ignore
+    except Exception:  # noqa: BLE001 - sim package absent or incomplete
+        return None
+    u = env.unwrapped
+    layout = getattr(u, 'layout', None)
+    for name in ('closest_reachable',):
+        fn = getattr(domain, name, None)
+        if fn is None:
+            continue
+        import inspect
+        try:
+            params = list(inspect.signature(fn).parameters)
+        except (TypeError, ValueError):
+            params = []
+        if len(params) >= 2 and layout is not None:
+            return lambda p: np.asarray(fn(layout, p), dtype=np.float64)
+        return lambda p: np.asarray(fn(p), dtype=np.float64)
+    dom_cls = getattr(domain, 'Domain', None) or getattr(domain, 'ReachableDomain', None)
+    if dom_cls is not None and layout is not None:
+        dom = dom_cls(layout)
+        return lambda p: np.asarray(dom.closest_reachable(p), dtype=np.float64)
+    return None
+
+
+def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple = (1.2, 2.0),
+                       seed: int = 20_000, closest_reachable: Callable | None = None) -> dict:
+    """The paper's unseen-scenario test: targets outside the reachable domain.
+
+    Targets are the env's own random targets pushed radially outward to ``scale`` x their
+    reach (``reset(options={'target': ...})``). The point mass should end where the domain is
+    closest to the target: we report the gap |P_final - closest_reachable(T)| (and, for
+    reference, |P_final - T| and |closest_reachable(T) - T|).
+    """
+    cr = closest_reachable or _closest_reachable_fn(env)
+    if cr is None:
+        return {'skipped': 'no closest_reachable() available (muscle_sim_node.domain)'}
+    rng = np.random.default_rng(seed)
+    u = env.unwrapped
+    gaps, dists, floor = [], [], []
+    dim = int(getattr(getattr(u, 'layout', None), 'dimension', 3) or 3)
+    for ep in range(episodes):
+        # a direction in the motion plane (2D: x-z) and a radius beyond the reachable edge
+        if dim == 2:
+            ang = rng.uniform(0, 2 * math.pi)
+            direction = np.array([math.sin(ang), 0.0, math.cos(ang)])
+        else:
+            v = rng.normal(size=3)
+            direction = v / np.linalg.norm(v)
+        edge = cr(direction * 10.0)               # far away along this direction
+        r_edge = float(np.linalg.norm(edge))
+        target = direction * r_edge * rng.uniform(*scale)
+        try:
+            obs, info = env.reset(seed=seed + ep, options={'target': target.tolist()})
+        except TypeError:
+            return {'skipped': 'env.reset does not accept options={"target": ...}'}
+        if not np.allclose(np.asarray(obs)[:3], target, atol=1e-6):
+            return {'skipped': 'env.reset ignored options["target"]'}
+        last = info
+        while True:
+            obs, r, term, trunc, last = env.step(policy(obs))
+            if term or trunc:
+                break
+        p = np.asarray(last['point_mass'], dtype=np.float64)
+        c = cr(target)
+        gaps.append(float(np.linalg.norm(p - c)))
+        dists.append(float(np.linalg.norm(p - target)))
+        floor.append(float(np.linalg.norm(c - target)))
+    g = np.asarray(gaps)
+    return {'n': episodes, 'gap_rmse': float(np.sqrt(np.mean(g ** 2))),
+            'gap_mean': float(g.mean()), 'gap_median': float(np.median(g)),
+            'gap_p95': float(np.percentile(g, 95)),
+            'distance_to_target_mean': float(np.mean(dists)),
+            'closest_reachable_to_target_mean': float(np.mean(floor))}

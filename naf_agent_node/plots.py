@@ -1,0 +1,123 @@
+"""PNG plots: learning curve, final-error histogram, example trajectories with anchors."""
+from __future__ import annotations
+
+import csv
+import pathlib
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def ema(x, alpha: float = 0.02):
+    """Bias-corrected exponential moving average (the paper's 'weighted exponential smoothing')."""
+    out, m, w = [], 0.0, 0.0
+    for v in x:
+        m = (1 - alpha) * m + alpha * v
+        w = (1 - alpha) * w + alpha
+        out.append(m / w)
+    return np.asarray(out)
+
+
+def read_episode_csv(path):
+    with open(path, newline='') as f:
+        rows = list(csv.DictReader(f))
+    return rows
+
+
+def learning_curve(csv_path, out_png, unit=('mm', 1000.0), title=''):
+    plt = _plt()
+    rows = read_episode_csv(csv_path)
+    if not rows:
+        return None
+    steps = np.array([float(r['total_steps']) for r in rows])
+    ret = np.array([float(r['return']) for r in rows])
+    dist = np.array([float(r['final_distance']) for r in rows]) * unit[1]
+    fig, ax = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    ax[0].plot(steps, ret, '.', ms=1, alpha=0.3, color='gray')
+    ax[0].plot(steps, ema(ret), color='C0')
+    ax[0].set_ylabel('episode reward')
+    ax[1].plot(steps, dist, '.', ms=1, alpha=0.3, color='gray')
+    ax[1].plot(steps, ema(dist), color='C1')
+    if 'threshold' in rows[0] and rows[0]['threshold'] not in ('', 'None'):
+        thr = np.array([float(r['threshold']) if r['threshold'] not in ('', 'None') else np.nan
+                        for r in rows]) * unit[1]
+        ax[1].plot(steps, thr, '--', color='C2', label='success threshold')
+        ax[1].legend()
+    ax[1].set_yscale('log')
+    ax[1].set_ylabel(f'final distance ({unit[0]})')
+    ax[1].set_xlabel('env steps')
+    if title:
+        ax[0].set_title(title)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def error_histogram(distances, out_png, unit=('mm', 1000.0), threshold=None, title=''):
+    plt = _plt()
+    d = np.asarray(distances) * unit[1]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.hist(d, bins=50, color='C0')
+    if threshold is not None:
+        ax.axvline(threshold * unit[1], color='C3', ls='--', label='success threshold')
+        ax.legend()
+    rmse = float(np.sqrt(np.mean(d ** 2))) if d.size else float('nan')
+    ax.set_xlabel(f'final distance ({unit[0]})')
+    ax.set_ylabel('episodes')
+    ax.set_title(f'{title} RMSE {rmse:.3g} {unit[0]}, n={d.size}'.strip())
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def trajectories(trajs, targets, out_png, anchors=None, unit=('mm', 1000.0), title=''):
+    """Point-mass paths in the x-z plane (3D layouts: projected) with anchors and targets."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 6))
+    k = unit[1]
+    if anchors is not None and len(anchors):
+        a = np.asarray(anchors) * k
+        ax.plot(a[:, 0], a[:, 2], 's', color='k', label='anchors')
+    for i, tr in enumerate(trajs):
+        tr = np.asarray(tr) * k
+        c = f'C{i % 10}'
+        ax.plot(tr[:, 0], tr[:, 2], '-', color=c, lw=1)
+        ax.plot(tr[-1, 0], tr[-1, 2], 'o', color=c, ms=4)
+        t = np.asarray(targets[i]) * k
+        ax.plot(t[0], t[2], 'x', color=c, ms=8)
+    ax.set_aspect('equal')
+    ax.set_xlabel(f'x ({unit[0]})')
+    ax.set_ylabel(f'z ({unit[0]})')
+    ax.set_title(title or 'example trajectories (x: target, o: final)')
+    if anchors is not None and len(anchors):
+        ax.legend(loc='upper right')
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def write_all(run_dir, eval_result, env, threshold=None, title=''):
+    from .envutil import anchors_of, distance_unit
+    run_dir = pathlib.Path(run_dir)
+    unit = distance_unit(env)
+    out = []
+    csv_path = run_dir / 'episodes.csv'
+    if csv_path.exists():
+        out.append(learning_curve(csv_path, run_dir / 'learning_curve.png', unit, title))
+    if eval_result is not None and eval_result.final_distances:
+        out.append(error_histogram(eval_result.final_distances, run_dir / 'error_histogram.png',
+                                   unit, threshold, title))
+        if eval_result.trajectories:
+            out.append(trajectories(eval_result.trajectories,
+                                    eval_result.targets[:len(eval_result.trajectories)],
+                                    run_dir / 'trajectories.png', anchors_of(env), unit, title))
+    return [p for p in out if p is not None]
