@@ -1,0 +1,99 @@
+"""Gymnasium environments over MuscleTask: the same simulator in-process (no ROS).
+
+Importing this module registers the paper's environments 'point2d_6', 'point2d_14',
+'point2d_24' and 'point3d_8' (gymnasium.make('point2d_6')). Any other layout, by env id or YAML
+path: make_env('example_ellipse_10') or MuscleEnv(layout='/path/to/layout.yaml').
+
+Observation: the target position (x, y, z) in m, float32 (y = 0 in 2D); the observation space
+is the anchors' bounding box (the domain lies inside the anchors' convex hull); in 2D its y
+range is [-h, h] (h: half the box's largest side) although y is always 0, so that scaling
+observations by the space never divides by zero.
+Action: the excitations, Box [0, 1]^N float32 (values outside are clipped by the task).
+Reward, termination: task.reward; truncation at layout.max_episode_steps (not terminal).
+info: point_mass (3,), distance (m), success (bool), episode (counted from 0 at the last seeded
+reset, so that seeded runs are identical), step, muscle_force (N,), episode_time (s).
+
+reset(seed=s) is reproducible: targets come from the env's np_random, and a seeded reset always
+puts P back at rest even when the layout keeps P between episodes (reset_point_mass: false).
+reset(options={'target': [x, y, z]}) fixes the target.
+"""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from .layout import PAPER_ENVS, Layout, load_layout
+from .task import MuscleTask
+
+
+class MuscleEnv(gym.Env):
+    metadata = {'render_modes': []}
+
+    def __init__(self, layout: str | Layout = 'point2d_6', render_mode=None, **overrides):
+        if render_mode is not None:
+            raise ValueError('MuscleEnv has no render modes; use the ROS node with RViz to view')
+        self.render_mode = None
+        lay = load_layout(layout, **overrides) if overrides or not isinstance(layout, Layout) \
+            else layout
+        self.task = MuscleTask(lay)
+        self.layout = lay
+        n = lay.num_muscles
+        lo = lay.anchors.min(axis=0)
+        hi = lay.anchors.max(axis=0)
+        if lay.dimension == 2:   # y is always 0; a non-degenerate range keeps normalising safe
+            half = 0.5 * float(np.max(hi - lo))
+            lo[1], hi[1] = -half, half
+        self.observation_space = spaces.Box(lo.astype(np.float32), hi.astype(np.float32),
+                                            dtype=np.float32)
+        self.action_space = spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32)
+        self._first_episode = None
+
+    @property
+    def domain(self):
+        return self.task.domain
+
+    def _obs(self, result):
+        return np.clip(result.target, self.observation_space.low,
+                       self.observation_space.high).astype(np.float32)
+
+    def _info(self, result):
+        return {'point_mass': result.point_mass, 'distance': result.distance,
+                'success': bool(result.terminal), 'episode': result.episode - self._first_episode,
+                'step': result.step, 'muscle_force': result.muscle_force,
+                'episode_time': result.step * self.layout.control_period}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        options = options or {}
+        target = options.get('target')
+        if target is None:
+            target = self.task.domain.sample(self.np_random)
+        result = self.task.reset(target, reset_point_mass=True if seed is not None else None)
+        if seed is not None or self._first_episode is None:
+            self._first_episode = result.episode
+        return self._obs(result), self._info(result)
+
+    def step(self, action):
+        result = self.task.step(action)
+        return (self._obs(result), float(result.reward), bool(result.terminal),
+                bool(result.truncated), self._info(result))
+
+    def close(self):
+        self.task.close()
+
+
+def make_env(name_or_layout_path: str | Layout = 'point2d_6', **overrides) -> MuscleEnv:
+    """A MuscleEnv for an env id (config/layouts/<id>.yaml), a layout YAML path or a Layout;
+    overrides as in layout.load_layout (control_period, max_episode_steps, ...)."""
+    return MuscleEnv(name_or_layout_path, **overrides)
+
+
+def register_envs():
+    for name in PAPER_ENVS:
+        if name not in gym.registry:
+            gym.register(id=name, entry_point='muscle_sim_node.envs:MuscleEnv',
+                         kwargs={'layout': name})
+
+
+register_envs()

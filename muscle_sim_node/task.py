@@ -1,0 +1,187 @@
+"""The ROS-free episode logic (paper, section 3.2): the one reward function and MuscleTask.
+
+MuscleTask is used unchanged by the Gymnasium environment (envs.py) and by the ROS node.
+
+Episode: reset() starts episode e (counting from 0) at step 0 with a target T; every step()
+holds the given excitations for exactly one control period (zero-order hold) and scores the move
+of P with ``reward``. The episode ends when |P - T| <= d_thres (terminal, reward omega) or after
+max_episode_steps steps (truncated, not terminal). Stepping a finished episode raises
+EpisodeDoneError.
+
+Point mass at a new episode (layout.reset_point_mass, default true): P is put back at its start
+position (layout.initial_position, by default the zero-excitation rest point) with zero velocity
+and zero excitation. Default true because (a) the paper says the state is reset, (b) a
+Gymnasium reset(seed=...) must be reproducible on its own, which a carried-over P breaks, and
+(c) the observation (the target only) then determines the episode's start. false reproduces the
+authors' code, where only the target moved and P stayed where the last episode left it (with the
+last excitation still held).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .domain import MotionDomain
+from .layout import Layout, load_layout
+from .muscles import validate_excitation
+from .physics import MuscleWorld
+
+
+class EpisodeDoneError(RuntimeError):
+    """step() called on an episode that is finished (terminal or truncated) or not started."""
+
+
+def reward(prev_distance: float, new_distance: float, step_index: int, threshold: float,
+           success_reward: float):
+    """The paper's reward (eq. 6) for the move from prev_distance to new_distance (m).
+
+    Returns (reward, terminal):
+      new_distance <= threshold       -> (success_reward, True)
+      new_distance <  prev_distance   -> (1 / step_index, False)   step_index t counts from 1
+      otherwise (no decrease)         -> (-1, False)
+    """
+    if step_index < 1:
+        raise ValueError(f'step_index counts from 1, got {step_index}')
+    if new_distance <= threshold:
+        return float(success_reward), True
+    if new_distance < prev_distance:
+        return 1.0 / step_index, False
+    return -1.0, False
+
+
+@dataclass
+class StepResult:
+    """One observation of the task, after reset() (step 0) or after a step()."""
+
+    episode: int
+    step: int
+    target: np.ndarray                 # (3,) m
+    point_mass: np.ndarray             # (3,) m
+    distance: float                    # |P - T|, m
+    reward: float                      # 0 at step 0
+    terminal: bool
+    truncated: bool
+    excitation: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (N,), empty at step 0
+    muscle_force: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) tensions, N
+    sim_time: float = 0.0              # simulated s since the task was created (all episodes)
+
+    @property
+    def done(self) -> bool:
+        return self.terminal or self.truncated
+
+    @property
+    def success(self) -> bool:
+        return self.terminal
+
+
+class MuscleTask:
+    """Episodes of point-to-point reaching on one layout (a Layout, an env id or a YAML path)."""
+
+    def __init__(self, layout: Layout | str, seed: int | None = None):
+        self._layout = load_layout(layout) if not isinstance(layout, Layout) else layout
+        self.world = MuscleWorld(self._layout)
+        self.domain = MotionDomain(self._layout, self.world.muscles)
+        self.rng = np.random.default_rng(seed)
+        lay = self._layout
+        self.start_position = (self.world.rest.copy() if lay.initial_position is None
+                               else np.array(lay.initial_position, dtype=np.float64))
+        self._episode = -1
+        self._step = 0
+        self._done = True
+        self._started = False
+        self._target = np.zeros(3)
+        self._distance = float('nan')
+
+    # --- properties -------------------------------------------------------------------------
+    @property
+    def layout(self) -> Layout:
+        return self._layout
+
+    @property
+    def num_muscles(self) -> int:
+        return self._layout.num_muscles
+
+    @property
+    def episode(self) -> int:
+        """Current episode number (0 after the first reset; -1 before)."""
+        return self._episode
+
+    @property
+    def step_index(self) -> int:
+        """Steps taken in the current episode (0 right after reset)."""
+        return self._step
+
+    @property
+    def done(self) -> bool:
+        return self._done
+
+    @property
+    def target(self) -> np.ndarray:
+        return self._target.copy()
+
+    # --- episode flow -----------------------------------------------------------------------
+    def seed(self, seed: int | None):
+        """Re-seed the target sampler."""
+        self.rng = np.random.default_rng(seed)
+
+    def sample_target(self, rng: np.random.Generator | None = None) -> np.ndarray:
+        return self.domain.sample(self.rng if rng is None else rng)
+
+    def reset(self, target: np.ndarray | None = None, *, reset_point_mass: bool | None = None
+              ) -> StepResult:
+        """Start a new episode. target: (3,) m, or None to sample one uniformly over the motion
+        domain. Any finite target is accepted (also outside the domain: the out-of-domain
+        test); in 2D its y is set to 0, the plane P moves in. reset_point_mass overrides the
+        layout's choice for this reset (None: layout.reset_point_mass; the very first episode
+        always starts from rest)."""
+        if target is None:
+            target = self.sample_target()
+        else:
+            target = np.array(target, dtype=np.float64).reshape(-1)
+            if target.shape != (3,) or not np.all(np.isfinite(target)):
+                raise ValueError(f'target must be 3 finite numbers (x, y, z), got {target}')
+            if self._layout.dimension == 2:
+                target[1] = 0.0
+        back = self._layout.reset_point_mass if reset_point_mass is None else reset_point_mass
+        if back or not self._started:
+            self.world.reset_state(self.start_position)
+            self.world.set_excitation(np.zeros(self.num_muscles))
+        self._started = True
+        self._episode += 1
+        self._step = 0
+        self._done = False
+        self._target = target
+        p = self.world.position
+        self._distance = float(np.linalg.norm(p - target))
+        return StepResult(episode=self._episode, step=0, target=target.copy(), point_mass=p,
+                          distance=self._distance, reward=0.0, terminal=False, truncated=False,
+                          excitation=np.zeros(0), muscle_force=self.world.muscle_forces(),
+                          sim_time=self.world.time)
+
+    def step(self, excitation) -> StepResult:
+        """Hold `excitation` (N values; validated, clipped to [0,1]) for one control period."""
+        if not self._started:
+            raise EpisodeDoneError('no episode: call reset() first')
+        if self._done:
+            raise EpisodeDoneError(f'episode {self._episode} is finished (step {self._step}); '
+                                   f'call reset() to start the next one')
+        a = validate_excitation(excitation, self.num_muscles)
+        self.world.set_excitation(a)
+        self.world.advance()
+        self._step += 1
+        p = self.world.position
+        new = float(np.linalg.norm(p - self._target))
+        lay = self._layout
+        r, terminal = reward(self._distance, new, self._step, lay.success_threshold,
+                             lay.success_reward)
+        truncated = (not terminal) and self._step >= lay.max_episode_steps
+        self._distance = new
+        self._done = terminal or truncated
+        return StepResult(episode=self._episode, step=self._step, target=self._target.copy(),
+                          point_mass=p, distance=new, reward=r, terminal=terminal,
+                          truncated=truncated, excitation=a,
+                          muscle_force=self.world.muscle_forces(), sim_time=self.world.time)
+
+    def close(self):
+        self.world.close()
