@@ -101,8 +101,11 @@ class EpisodeRecorder(Node):
         self.per_bag = declare('episodes_per_bag', 10, 'Episodes per bag when split=episodes')
         self.close_delay = declare(
             'close_delay', 2.0,
-            'Seconds a superseded bag stays open for late messages when its EpisodeSummary '
-            'has not arrived (0.2 s after the summary)')
+            'Seconds a superseded bag (a later episode has started) stays open for late '
+            'messages when its EpisodeSummary has not arrived')
+        self.summary_close_delay = declare(
+            'summary_close_delay', 0.1,
+            'Seconds a superseded bag stays open once its EpisodeSummary has arrived')
         if self.storage not in ('mcap', 'sqlite3'):
             raise ValueError(f"storage must be 'mcap' or 'sqlite3', not {self.storage!r}")
         if self.split not in SPLIT_MODES:
@@ -138,7 +141,7 @@ class EpisodeRecorder(Node):
                 self._subscribe(resolved, STACK_TOPICS[rel])
             else:
                 self.wanted.append(resolved)
-        self.create_timer(0.1, self._housekeeping)
+        self.create_timer(0.05, self._housekeeping)
         self._last_graph = 0.0
         self.get_logger().info(
             f'recording {sorted(self.subs) + self.wanted} to {self.out_dir} '
@@ -299,7 +302,7 @@ class EpisodeRecorder(Node):
         for key, bag in list(self.bags.items()):
             if bag.superseded_at is None:
                 continue
-            delay = 0.2 if bag.summarized else self.close_delay
+            delay = self.summary_close_delay if bag.summarized else self.close_delay
             if now - bag.superseded_at >= delay:
                 self._close(key)
 
