@@ -83,6 +83,11 @@ class AgentConfig:
             if not cond:
                 raise ConfigError(f'{key}={getattr(self, key)!r}: {why}')
 
+        for key in FIELD_TYPES:
+            v = getattr(self, key)
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ConfigError(f'{key}={v!r}: must be finite')
+
         for key in ('hidden_mu', 'hidden_v', 'hidden_l'):
             v = getattr(self, key)
             need(isinstance(v, list) and len(v) >= 1 and all(isinstance(x, int) and x > 0 for x in v),
@@ -123,10 +128,6 @@ class AgentConfig:
         need(self.checkpoint_interval >= 0, 'checkpoint_interval', 'must be >= 0 (0 = final only)')
         need(self.num_threads >= 1, 'num_threads', 'must be >= 1')
         need(self.log_interval >= 1, 'log_interval', 'must be >= 1')
-        for key in FIELD_TYPES:
-            v = getattr(self, key)
-            if isinstance(v, float) and not math.isfinite(v):
-                raise ConfigError(f'{key}={v!r}: must be finite')
         return self
 
     def to_json(self) -> str:
@@ -148,6 +149,11 @@ _HINTS = typing.get_type_hints(AgentConfig)
 def _coerce(key: str, value: Any, source: str) -> Any:
     hint = _HINTS[key]
     where = f'{source}: {key}={value!r}'
+    if hint in (int, float) and isinstance(value, str):
+        try:                      # YAML 1.1 reads 1e-3 as a string
+            value = float(value)
+        except ValueError:
+            pass
     if hint is bool:
         if isinstance(value, bool):
             return value

@@ -106,24 +106,17 @@ def _closest_reachable_fn(env):
         from muscle_sim_node import domain  # type: ignore
     except Exception:  # noqa: BLE001 - sim package absent or incomplete
         return None
-    u = env.unwrapped
-    layout = getattr(u, 'layout', None)
-    for name in ('closest_reachable',):
-        fn = getattr(domain, name, None)
-        if fn is None:
-            continue
-        import inspect
-        try:
-            params = list(inspect.signature(fn).parameters)
-        except (TypeError, ValueError):
-            params = []
-        if len(params) >= 2 and layout is not None:
-            return lambda p: np.asarray(fn(layout, p), dtype=np.float64)
-        return lambda p: np.asarray(fn(p), dtype=np.float64)
-    dom_cls = getattr(domain, 'Domain', None) or getattr(domain, 'ReachableDomain', None)
-    if dom_cls is not None and layout is not None:
-        dom = dom_cls(layout)
-        return lambda p: np.asarray(dom.closest_reachable(p), dtype=np.float64)
+    layout = getattr(env.unwrapped, 'layout', None)
+    if layout is None:
+        return None
+    domain_for = getattr(domain, 'domain_for', None)
+    if domain_for is not None:
+        dom = domain_for(layout)
+        return lambda p: np.asarray(dom.closest_reachable(np.asarray(p, dtype=np.float64)),
+                                    dtype=np.float64)
+    fn = getattr(domain, 'closest_reachable', None)
+    if fn is not None:
+        return lambda p: np.asarray(fn(layout, p), dtype=np.float64)
     return None
 
 

@@ -1,0 +1,249 @@
+"""NAF agent mechanics: target updates, dual buffer, OU schedule, streams, checkpoints, guards."""
+import os
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from naf_agent_node.agent import CheckpointError, NAFAgent, NonFiniteError
+from naf_agent_node.config import AgentConfig
+
+torch.set_num_threads(1)
+
+
+def _target_params(ag):
+    return [p.detach().clone() for p in ag.target.parameters()]
+
+
+def _same(a, b):
+    return all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+def _fill(ag, steps, episode_len=10, seed=0, stream=0, learn=True):
+    rng = np.random.default_rng(seed)
+    for i in range(steps):
+        o = rng.uniform(-1, 1, ag.obs_dim)
+        a = ag.act(o, True, stream=stream)
+        ag.observe(o, a, float(rng.choice([-1.0, 0.5, 5.0])), rng.uniform(-1, 1, ag.obs_dim),
+                   False, stream=stream)
+        if learn:
+            ag.update()
+        if (i + 1) % episode_len == 0:
+            ag.end_episode(stream=stream, success=False)
+
+
+def test_target_changes_exactly_at_episode_ends():
+    ag = NAFAgent(3, 4, AgentConfig(warmup_steps=20, batch_size=8), seed=1)
+    _fill(ag, 40, episode_len=20)                      # past warm-up, learning
+    rng = np.random.default_rng(5)
+    before = _target_params(ag)
+    for ep in range(3):
+        for t in range(15):
+            o = rng.uniform(-1, 1, 3)
+            ag.observe(o, ag.act(o, True), -1.0, o, False)
+            assert ag.update() is not None
+            assert _same(before, _target_params(ag)), 'target moved inside an episode'
+        online = [p.detach().clone() for p in ag.net.parameters()]
+        assert not _same(before, online)
+        ag.end_episode()
+        after = _target_params(ag)
+        assert _same(after, online), "target is not V's copy right after the episode end"
+        before = after
+
+
+@pytest.mark.parametrize('mode', ['steps', 'soft'])
+def test_other_target_modes(mode):
+    ag = NAFAgent(3, 2, AgentConfig(warmup_steps=8, batch_size=4, target_update=mode,
+                                    target_update_interval=5, tau=0.5), seed=0)
+    _fill(ag, 10, episode_len=10, learn=False)
+    t0 = _target_params(ag)
+    rng = np.random.default_rng(0)
+    for i in range(5):
+        o = rng.uniform(-1, 1, 3)
+        ag.observe(o, ag.act(o, True), -1.0, o, False)
+        ag.update()
+        t1 = _target_params(ag)
+        if mode == 'steps':
+            assert _same(t0, t1) == ((ag.updates % 5) != 0)
+        else:
+            assert not _same(t0, t1)
+        t0 = t1
+    ag.end_episode()
+    assert _same(t0, _target_params(ag))      # no hard copy at episode end in these modes
+
+
+def test_back_buffer_never_holds_running_episode():
+    ag = NAFAgent(3, 2, AgentConfig(warmup_steps=0, batch_size=2, buffer_capacity=64), seed=0)
+    rng = np.random.default_rng(0)
+    for ep in range(20):
+        marker = 100.0 + ep                         # reward tags the episode
+        for t in range(int(rng.integers(3, 9))):
+            o = rng.uniform(-1, 1, 3)
+            ag.observe(o, ag.act(o, True), marker, o, False)
+            rows = ag.buffer[:ag.buffer_size]
+            assert not bool((rows[:, ag._col_r] == marker).any())
+            ag.update()
+        ag.end_episode()
+        rows = ag.buffer[:ag.buffer_size]
+        assert bool((rows[:, ag._col_r] == marker).any())
+    assert ag.buffer_size == 64                      # ring buffer wrapped
+    # discard_episode drops a partial episode
+    n0 = ag.buffer_size
+    o = np.zeros(3)
+    ag.observe(o, ag.act(o, True), 999.0, o, False)
+    ag.discard_episode()
+    ag.end_episode()
+    assert not bool((ag.buffer[:, ag._col_r] == 999.0).any()) and ag.buffer_size == n0
+
+
+def test_streams_have_separate_episode_buffers_and_noise():
+    ag = NAFAgent(3, 3, AgentConfig(warmup_steps=0, batch_size=1), seed=0)
+    o = np.zeros(3)
+    for _ in range(5):
+        ag.observe(o, ag.act(o, True, stream=0), 1.0, o, False, stream=0)
+        ag.observe(o, ag.act(o, True, stream=1), 2.0, o, False, stream=1)
+    assert not np.allclose(ag.streams[0].noise, ag.streams[1].noise)
+    ag.end_episode(stream=1)
+    rows = ag.buffer[:ag.buffer_size]
+    assert ag.buffer_size == 5 and bool((rows[:, ag._col_r] == 2.0).all())
+    assert ag.episode_length(0) == 5 and ag.episode_length(1) == 0
+    assert np.all(ag.streams[1].noise == 0) and not np.all(ag.streams[0].noise == 0)
+    assert ag.total_steps == 10 and ag.episodes == 1
+    # terminal flag stored as not_done = 0
+    ag.observe(o, ag.act(o, True, stream=0), 5.0, o, True, stream=0)
+    ag.end_episode(stream=0)
+    rows = ag.buffer[:ag.buffer_size]
+    assert rows[-1, ag._col_nd] == 0.0 and bool((rows[:-1, ag._col_nd] == 1.0).all())
+
+
+def test_ou_sigma_schedule_and_noise_off():
+    cfg = AgentConfig(ou_sigma_start=0.35, ou_sigma_end=0.05, ou_anneal_steps=1000)
+    ag = NAFAgent(3, 2, cfg)
+    assert ag.sigma(0) == pytest.approx(0.35)
+    assert ag.sigma(500) == pytest.approx(0.20)
+    assert ag.sigma(1000) == pytest.approx(0.05)
+    assert ag.sigma(10 ** 6) == pytest.approx(0.05)
+    ag.total_steps = 250
+    assert ag.sigma() == pytest.approx(0.275)
+    o = np.ones(3) * 0.3
+    a0 = ag.act(o, explore=False)
+    assert np.array_equal(a0, ag.act(o, explore=False))
+    assert 0 not in ag.streams                       # greedy acting touches no noise state
+    # OU stationary spread ~ sigma * sqrt(dt / (1 - (1 - theta dt)^2))
+    ag2 = NAFAgent(3, 1, AgentConfig(ou_sigma_start=0.05, ou_sigma_end=0.05))
+    xs = []
+    for _ in range(4000):
+        ag2.act(o, explore=True)
+        xs.append(ag2.streams[0].noise[0])
+    c = ag2.config
+    expect = 0.05 * np.sqrt(c.ou_dt / (1 - (1 - c.ou_theta * c.ou_dt) ** 2))
+    assert np.std(xs[500:]) == pytest.approx(expect, rel=0.35)
+
+
+def test_checkpoint_round_trip_identical_actions_and_counters(tmp_path):
+    cfg = AgentConfig(warmup_steps=20, batch_size=8, curriculum=True,
+                      curriculum_initial_threshold=0.01)
+    ag = NAFAgent(3, 5, cfg, seed=3)
+    _fill(ag, 120, episode_len=15)
+    o = np.array([0.1, -0.2, 0.3])
+    ag.observe(o, ag.act(o, True, stream=2), 0.0, o, False, stream=2)   # stream-2 noise state
+    path = ag.save(tmp_path / 'ck.pt')
+    assert not [p for p in os.listdir(tmp_path) if p.endswith('.tmp')]
+    torch.load(path, weights_only=True)                # loadable by the safe loader
+    b = NAFAgent.load(path)
+    assert (b.total_steps, b.episodes, b.updates) == (ag.total_steps, ag.episodes, ag.updates)
+    assert b.success_threshold == ag.success_threshold == 0.01
+    assert b.buffer_size == ag.buffer_size and torch.equal(b.buffer[:b.buffer_size],
+                                                           ag.buffer[:ag.buffer_size])
+    for s in (0, 2):
+        assert np.array_equal(ag.act(o, explore=False), b.act(o, explore=False))
+        assert np.array_equal(ag.act(o, True, stream=s), b.act(o, True, stream=s))
+    # identical learning afterwards (optimiser state, sampling RNG, noise RNG restored)
+    ra, rb = ag.update(), b.update()
+    assert ra == rb
+    for x, y in zip(ag.net.parameters(), b.net.parameters()):
+        assert torch.equal(x, y)
+    # load_state in place, and the shape check
+    c = NAFAgent(3, 5, cfg, seed=99)
+    c.load_state(path)
+    assert c.total_steps == ag.total_steps - 0 and np.array_equal(
+        c.act(o, False), NAFAgent.load(path).act(o, False))
+    with pytest.raises(CheckpointError, match='act_dim'):
+        NAFAgent(3, 6, cfg).load_state(path)
+    with pytest.raises(CheckpointError):
+        NAFAgent(3, 5, AgentConfig(hidden_mu=[16, 32])).load_state(path)
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ('touch ' + str(_Evil.flag),))
+
+
+def test_malicious_and_foreign_checkpoints_refused(tmp_path):
+    flag = tmp_path / 'pwned'
+    _Evil.flag = flag
+    evil = tmp_path / 'evil.pt'
+    with open(evil, 'wb') as f:
+        pickle.dump({'format': 'muscle_naf/naf_agent', 'x': _Evil()}, f)
+    with pytest.raises(CheckpointError, match='safe loader'):
+        NAFAgent.load(evil)
+    assert not flag.exists()
+    torch.save({'hello': torch.zeros(2)}, tmp_path / 'foreign.pt')
+    with pytest.raises(CheckpointError, match='not a muscle_naf'):
+        NAFAgent.load(tmp_path / 'foreign.pt')
+    (tmp_path / 'junk.pt').write_bytes(b'not a checkpoint at all')
+    with pytest.raises(CheckpointError):
+        NAFAgent.load(tmp_path / 'junk.pt')
+    with pytest.raises(CheckpointError, match='no such'):
+        NAFAgent.load(tmp_path / 'missing.pt')
+
+
+def test_nan_guard_leaves_weights_intact(tmp_path):
+    ag = NAFAgent(3, 4, AgentConfig(warmup_steps=10, batch_size=4), seed=0)
+    _fill(ag, 30, episode_len=10)
+    good = [p.detach().clone() for p in ag.net.parameters()]
+    opt_state = [t.clone() for t in ag._exp_avgs]
+    updates = ag.updates
+    # inject a non-finite reward into the back buffer -> non-finite loss
+    ag.buffer[:ag.buffer_size, ag._col_r] = float('nan')
+    with pytest.raises(NonFiniteError, match='weights left unchanged'):
+        ag.update()
+    assert ag.updates == updates
+    assert all(torch.equal(a, b) for a, b in zip(good, ag.net.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(opt_state, ag._exp_avgs))
+    path = ag.save(tmp_path / 'after_nan.pt')
+    b = NAFAgent.load(path)
+    assert all(torch.equal(a, p) for a, p in zip(good, b.net.parameters()))
+    # an injected inf loss through the generic path
+    ag.buffer[:ag.buffer_size, ag._col_r] = 0.0
+    q = ag.q_terms(torch.zeros(2, 3), torch.zeros(2, 4))[0]
+    with pytest.raises(NonFiniteError):
+        ag._apply((q * float('inf')).mean(), q)
+    assert all(torch.equal(a, b) for a, b in zip(good, ag.net.parameters()))
+    # a non-finite action is refused too
+    with torch.no_grad():
+        ag.net.weights[-1][:, 0] = float('nan')
+    with pytest.raises(NonFiniteError, match='action'):
+        ag.act(np.ones(3), explore=False)
+
+
+def test_curriculum_shrinks_threshold():
+    cfg = AgentConfig(curriculum=True, curriculum_window=10, curriculum_success_rate=0.8,
+                      curriculum_factor=0.5, curriculum_min_threshold=0.001)
+    ag = NAFAgent(3, 2, cfg)
+    assert ag.success_threshold is None
+    ag.set_success_threshold(0.005)                 # trainer: from the env's own threshold
+    assert ag.success_threshold == 0.005
+    for i in range(10):
+        ag.end_episode(success=i % 2 == 0)           # 50 %: no change
+    assert ag.success_threshold == 0.005
+    for i in range(10):
+        ag.end_episode(success=True)
+    assert ag.success_threshold == 0.0025
+    for _ in range(40):
+        ag.end_episode(success=True)
+    assert ag.success_threshold == 0.001            # floor
+    off = NAFAgent(3, 2, AgentConfig())
+    off.set_success_threshold(0.005)
+    assert off.success_threshold is None            # disabled: env left alone
