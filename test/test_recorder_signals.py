@@ -59,8 +59,9 @@ def test_signal_mid_episode_closes_every_bag(tmp_path, sig):
     assert max(m.step for t, _, _, m in last if t == '/step_feedback') == 2
 
 
-def test_sigkill_keeps_finished_episodes(tmp_path):
-    out, paused, rec, _ = paused_run(tmp_path, signal.SIGKILL)
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_sigkill_keeps_finished_episodes(tmp_path, storage):
+    out, paused, rec, _ = paused_run(tmp_path, signal.SIGKILL, storage)
     assert rec.returncode == -signal.SIGKILL
     bags = bag_dirs(out)
     assert [b.name for b in bags] == ['sig_ep000000', 'sig_ep000001', 'sig_ep000002']
@@ -70,11 +71,18 @@ def test_sigkill_keeps_finished_episodes(tmp_path):
             per_topic[check_fields(topic, msgtype, msg, STEPS)] += 1
         assert per_topic['step_feedback'] == STEPS + 1 and per_topic['episode_summary'] == 1
         assert per_topic['excitation'] == STEPS
-    # the open bag is lost: no metadata.yaml, and the MCAP has no chunk yet
+    # the open bag is lost: no metadata.yaml; the MCAP has no chunk yet, the sqlite3
+    # database no committed message
     assert not (bags[2] / 'metadata.yaml').exists()
-    mcap = next(bags[2].glob('*.mcap'))
-    size = mcap.stat().st_size
-    print(f'\nSIGKILL mid-episode 2: open bag {mcap.name} is {size} bytes, no metadata.yaml')
+    data = next(bags[2].glob('*.mcap' if storage == 'mcap' else '*.db3'))
+    rows = None
+    if storage == 'sqlite3':
+        import sqlite3
+        with sqlite3.connect(data) as db:
+            rows = db.execute('SELECT COUNT(*) FROM messages').fetchone()[0]
+        assert rows == 0
+    print(f'\nSIGKILL mid-episode 2 ({storage}): open bag {data.name} is '
+          f'{data.stat().st_size} bytes, no metadata.yaml, messages table rows: {rows}')
     # the report skips the unfinished bag with a warning and reports the rest
     res = subprocess.run([sys.executable, '-m', 'muscle_naf.bag_report', str(out),
                           '--out', str(tmp_path / 'rep')], capture_output=True, text=True,
