@@ -11,10 +11,12 @@ import bisect
 import datetime
 import pathlib
 import signal
+import sys
 import time
 from collections import OrderedDict
 
 import rclpy
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -85,6 +87,13 @@ class EpisodeRecorder(Node):
         stamp = datetime.datetime.now().strftime('%Y%m%d_%H%M%S')
 
         def declare(name, default, description):
+            if isinstance(default, float):  # accept 1 as well as 1.0 on the command line
+                value = self.declare_parameter(name, default, ParameterDescriptor(
+                    description=description, dynamic_typing=True)).value
+                try:
+                    return float(value)
+                except (TypeError, ValueError):
+                    raise ValueError(f'{name} must be a number, not {value!r}') from None
             return self.declare_parameter(
                 name, default, ParameterDescriptor(description=description)).value
 
@@ -244,8 +253,8 @@ class EpisodeRecorder(Node):
         return bag
 
     def _write(self, bag, topic, stamp, data):
-        if topic not in self.offered:
-            self._refresh_offered(topic)
+        if topic not in self.offered and not self._refresh_offered(topic):
+            self.offered[topic] = []  # publisher already gone; housekeeping retries
         bag.write(topic, self.types[topic], self.offered.get(topic, []), stamp, data)
         if topic in self.latched:
             self.latched[topic][2] = True
@@ -308,7 +317,11 @@ class EpisodeRecorder(Node):
 
     def _close(self, key):
         bag = self.bags.pop(key)
-        bag.close()
+        try:
+            bag.close()
+        except Exception as exc:  # noqa: BLE001 - keep closing the other bags
+            self.get_logger().error(f'closing bag {bag.path} failed: {exc}')
+            return
         self.closed.append((bag.path, bag.count))
         self.get_logger().info(f'closed bag {bag.path} ({bag.count} messages)')
 
@@ -355,6 +368,7 @@ def main(args=None):
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    code = 0
     try:
         node = EpisodeRecorder()
         executor = SingleThreadedExecutor()
@@ -365,12 +379,16 @@ def main(args=None):
         node.drain(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except (ValueError, ParameterException) as exc:  # bad parameter value
+        print(f'episode_recorder: error: {exc}', file=sys.stderr)
+        code = 2
     finally:
         if node is not None:
             node.close_all()
             node.destroy_node()
         rclpy.try_shutdown()
+    return code
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())
