@@ -63,9 +63,12 @@ def static_stiffness(muscles: MuscleSet, anchors, x, a):
     return t @ u, kmat
 
 
-def equilibrium(muscles: MuscleSet, anchors, a, x0, dimension=3, tol=1e-12, max_iter=100):
-    """Static equilibrium of P for excitations a: Newton on the muscles' potential energy with a
-    backtracking line search, from x0. Returns x (3,). In 2D, y stays at 0."""
+def equilibrium(muscles: MuscleSet, anchors, a, x0, dimension=3, tol=1e-12, max_iter=200):
+    """A stable static equilibrium of P for excitations a, from x0: Newton on the muscles'
+    potential energy with a backtracking line search (accepting steps that lower the energy or,
+    once the energy is flat to rounding, the force). A saddle or maximum (possible with Thelen
+    muscles' negative stiffness) is left by a small push along the unstable direction. In 2D,
+    y stays at 0. Returns x (3,)."""
     x = np.array(x0, dtype=np.float64)
     dims = [0, 2] if dimension == 2 else [0, 1, 2]
     if dimension == 2:
@@ -75,25 +78,33 @@ def equilibrium(muscles: MuscleSet, anchors, a, x0, dimension=3, tol=1e-12, max_
         lengths, _ = geometry(anchors, y)
         return float(muscles.potential(lengths, a).sum())
 
+    scale = float(np.linalg.norm(anchors - x, axis=1).mean())
     e = energy(x)
     for _ in range(max_iter):
         f, kmat = static_stiffness(muscles, anchors, x, a)
         fr = f[dims]
-        if np.linalg.norm(fr) < tol:
-            break
         kr = -kmat[np.ix_(dims, dims)]
-        try:
+        fnorm = np.linalg.norm(fr)
+        lam, vec = np.linalg.eigh(kr)
+        if fnorm < tol:
+            if lam[0] > 0:
+                break
+            x[dims] += 1e-3 * scale * vec[:, 0]      # unstable stationary point: push off
+            e = energy(x)
+            continue
+        if lam[0] > 1e-12 * max(1.0, lam[-1]):
             step = np.linalg.solve(kr, fr)
-            if not np.all(np.isfinite(step)) or step @ fr <= 0:
-                raise np.linalg.LinAlgError
-        except np.linalg.LinAlgError:
-            step = fr / max(np.abs(np.diag(kr)).max(), 1e-9)   # gradient step
+        else:                                     # not convex here: a damped gradient step
+            step = fr / max(abs(lam).max(), 1e-9)
         t = 1.0
         while True:
             y = x.copy()
             y[dims] += t * step
             ey = energy(y)
             if ey <= e - 1e-4 * t * (step @ fr) or t < 1e-10:
+                break
+            fy = static_force(muscles, anchors, y, a)[dims]
+            if abs(ey - e) <= 1e-13 * max(abs(e), 1e-30) and np.linalg.norm(fy) < fnorm:
                 break
             t *= 0.5
         x, e = y, ey
