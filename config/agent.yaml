@@ -23,6 +23,7 @@ learning:
   huber_delta: 1.0
   grad_clip: 0.0            # max global gradient norm, 0 = off
   updates_per_step: 1
+  backward: manual          # manual (hand-written gradients, ~2x faster) | autograd (reference)
 replay:                     # dual buffer: episode buffer -> back buffer at episode end
   buffer_capacity: 50000
   episode_buffer_capacity: 5000

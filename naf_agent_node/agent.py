@@ -213,7 +213,10 @@ class NAFAgent:
         self._found_inf = torch.zeros(1)
         self._one = torch.ones(1)
 
-        self._rows, _, self._scatter = _tril_helpers(n)
+        self._rows, self._cols, self._scatter = _tril_helpers(n)
+        self._rows_onehot = torch.zeros(len(self._rows), n)
+        if len(self._rows):
+            self._rows_onehot[torch.arange(len(self._rows)), self._rows] = 1.0
         # replay: [s | a | r | not_done | s'] float32, one row per transition
         self._w = 2 * d + n + 2
         self._col_a, self._col_r, self._col_nd, self._col_s2 = d, d + n, d + n + 1, d + n + 2
@@ -254,9 +257,13 @@ class NAFAgent:
         self._steps = [x['step'] for x in st]
         g = self.optim.param_groups[0]
         self._betas = tuple(g['betas'])
-        masked = [(w, m) for w, m in zip(self.net.weights, self.net.masks()) if not bool(m.all())]
-        self._masked_w = [w for w, _ in masked]
-        self._masks = [m for _, m in masked]
+        masks = self.net.masks()
+        self._masked_idx = [i for i, m in enumerate(masks) if not bool(m.all())]
+        self._masks = [masks[i] for i in self._masked_idx]
+        nw = len(self.net.weights)
+        assert params[:nw] == list(self.net.weights)      # weights first, then biases
+        self._wd = [w.detach() for w in self.net.weights]
+        self._bd = [b.detach() for b in self.net.biases]
 
     def _refresh_views(self):
         """numpy views (shared memory) of mu's block, for allocation-free acting."""
@@ -475,24 +482,112 @@ class NAFAgent:
         b = self._buf_np[idx]
         y = b[:, d + n] + np.float32(c.gamma) * b[:, d + n + 1] * self.target_v(b[:, d + n + 2:])
         bt = torch.from_numpy(b)
-        q, _, _, _ = self.q_terms(bt[:, :d], bt[:, d:d + n])
         yt = torch.from_numpy(y)
+        if c.backward == 'manual':
+            grads, loss, q = self._manual_grads(bt[:, :d], bt[:, d:d + n], yt)
+            return self._apply_grads(grads, loss, q)
+        q, _, _, _ = self.q_terms(bt[:, :d], bt[:, d:d + n])
         if c.loss == 'mse':
             loss = torch.nn.functional.mse_loss(q, yt)
         else:
             loss = torch.nn.functional.huber_loss(q, yt, delta=c.huber_delta)
         return self._apply(loss, q)
 
-    def _apply(self, loss: torch.Tensor, q: torch.Tensor) -> dict:
-        """Backward, non-finite guard, optional clipping, fused Adam, target update."""
+    def _manual_grads(self, s: torch.Tensor, a: torch.Tensor, y: torch.Tensor):
+        """Loss gradients of the fused net by hand (no autograd graph): ~half the ops' cost.
+
+        Same maths as ``q_terms`` + the loss; ``test_naf_model`` checks it against autograd.
+        """
         c = self.config
-        params = self._params
-        for p in params:
+        n = self.act_dim
+        ws, bs = self._wd, self._bd
+        x = torch.cat([s, a], 1) if self.net.l_input_action else s
+        hs = [x]
+        last = len(ws) - 1
+        for i in range(last):
+            x = torch.relu(torch.addmm(bs[i], x, ws[i]))
+            hs.append(x)
+        out = torch.addmm(bs[last], x, ws[last])
+        # ---- head: Q = V - 1/2 ||L^T (a - mu)||^2
+        mu = torch.sigmoid(out[:, :n] * c.mu_slope)
+        v = out[:, n]
+        raw = out[:, n + 1:]
+        if c.l_preact_clip > 0:
+            raw_c = raw.clamp(-c.l_preact_clip, c.l_preact_clip)
+        else:
+            raw_c = raw
+        dpre = raw_c[:, :n]
+        if c.l_diag == 'softplus':
+            diag = torch.nn.functional.softplus(dpre)
+            ddiag = torch.sigmoid(dpre)
+            diag = diag + c.l_diag_eps
+        else:
+            ddiag = torch.exp(dpre)
+            diag = ddiag + c.l_diag_eps
+        if not self._unit_bounds:
+            a = (a - self._low_t) / self._scale_t
+        dl = a - mu
+        if n > 1:
+            off = raw_c[:, n:]
+            gi = dl.index_select(1, self._rows)
+            yv = torch.addmm(dl * diag, gi * off, self._scatter)
+        else:
+            yv = dl * diag
+        if c.v_output_relu:
+            v = torch.relu(v)
+        q = torch.add(v, yv.square().sum(1), alpha=-0.5)
+        e = q - y
+        bsz = e.shape[0]
+        if c.loss == 'mse':
+            loss = torch.dot(e, e) / bsz
+            dq = e * (2.0 / bsz)
+        else:
+            loss = torch.nn.functional.huber_loss(q, y, delta=c.huber_delta)
+            dq = e.clamp(-c.huber_delta, c.huber_delta) / bsz
+        # ---- head backward
+        dyv = yv * dq.unsqueeze(1)          # = -dLoss/dyv
+        if n > 1:
+            dyc = dyv.index_select(1, self._cols)
+            d_off = gi * dyc
+            d_dl = torch.addmm(dyv * diag, dyc * off, self._rows_onehot)   # = -dLoss/ddl
+        else:
+            d_dl = dyv * diag
+        d_dpre = (dyv * dl).mul_(ddiag).neg_()
+        d_mu_pre = (d_dl * torch.addcmul(mu, mu, mu, value=-1.0)).mul_(c.mu_slope)
+        dv = dq.unsqueeze(1)
+        if c.v_output_relu:
+            dv = dv * (v > 0).unsqueeze(1)
+        parts = [d_mu_pre, dv, d_dpre] + ([d_off.neg_()] if n > 1 else [])
+        dout = torch.cat(parts, 1)
+        if c.l_preact_clip > 0:
+            dout[:, n + 1:] *= (raw.abs() <= c.l_preact_clip)
+        # ---- MLP backward
+        gw = [None] * len(ws)
+        gb = [None] * len(ws)
+        dz = dout
+        for i in range(last, -1, -1):
+            gw[i] = torch.mm(hs[i].t(), dz)
+            gb[i] = dz.sum(0)
+            if i:
+                dz = torch.ops.aten.threshold_backward(torch.mm(dz, ws[i].t()), hs[i], 0)
+        # parameter order of net.parameters(): weights then biases (ParameterList order)
+        grads = gw + gb
+        return grads, loss, q
+
+    def _apply(self, loss: torch.Tensor, q: torch.Tensor) -> dict:
+        """Autograd path: backward, then the common guarded step."""
+        for p in self._params:
             p.grad = None
         loss.backward()
-        grads = [p.grad for p in params]
+        return self._apply_grads([p.grad for p in self._params], loss, q)
+
+    def _apply_grads(self, grads, loss: torch.Tensor, q: torch.Tensor) -> dict:
+        """Mask cross-block grads, non-finite guard, optional clipping, fused Adam, target."""
+        c = self.config
+        params = self._params
+        grads = list(grads)
         if self._masks:   # keep the fused networks separate: zero cross-block gradients
-            torch._foreach_mul_([w.grad for w in self._masked_w], self._masks)
+            torch._foreach_mul_([grads[i] for i in self._masked_idx], self._masks)
         found = self._found_inf
         found.zero_()
         torch._amp_foreach_non_finite_check_and_unscale_(grads, found, self._one)

@@ -50,6 +50,7 @@ class AgentConfig:
     huber_delta: float = 1.0
     grad_clip: float = 0.0           # max global grad norm (0 = off)
     updates_per_step: int = 1        # gradient steps per env step (trainer)
+    backward: str = 'manual'         # 'manual' (hand-written gradients, fast) or 'autograd'
     # --- replay (dual buffer) ---
     buffer_capacity: int = 50000
     episode_buffer_capacity: int = 5000
@@ -108,6 +109,7 @@ class AgentConfig:
         need(self.loss in ('mse', 'huber'), 'loss', "must be 'mse' or 'huber'")
         need(self.huber_delta > 0, 'huber_delta', 'must be > 0')
         need(self.grad_clip >= 0, 'grad_clip', 'must be >= 0 (0 = off)')
+        need(self.backward in ('manual', 'autograd'), 'backward', "must be 'manual' or 'autograd'")
         need(self.updates_per_step >= 0, 'updates_per_step', 'must be >= 0')
         need(self.buffer_capacity >= self.batch_size, 'buffer_capacity', 'must be >= batch_size')
         need(self.episode_buffer_capacity >= 1, 'episode_buffer_capacity', 'must be >= 1')

@@ -48,7 +48,52 @@ def env_dims(env):
 
 
 # ---- d_thres curriculum hook: the agent decides, the env applies ----
+try:
+    import gymnasium as _gym
+
+    class SuccessThresholdWrapper(_gym.Wrapper):
+        """Applies a (changing) success threshold d_thres to an env that reports
+        ``info['distance']``: distance <= d_thres -> reward ``success_reward``, terminal,
+        ``info['success'] = True``. The wrapped env must be made with a threshold <= any value
+        used here (e.g. ``gym.make('point2d_6', success_threshold=1e-9)``): the paper's reward
+        (eq. 6) only differs between thresholds in its success branch, so every other step's
+        reward is the inner env's own.
+        """
+
+        def __init__(self, env, success_threshold: float, success_reward: float = 5.0):
+            super().__init__(env)
+            self.success_threshold = float(success_threshold)
+            self.success_reward = float(success_reward)
+
+        def set_success_threshold(self, value: float):
+            self.success_threshold = float(value)
+
+        def step(self, action):
+            obs, r, term, trunc, info = self.env.step(action)
+            if 'distance' in info and float(info['distance']) <= self.success_threshold:
+                r, term, trunc = self.success_reward, True, False
+                info = dict(info, success=True)
+            return obs, r, term, trunc, info
+except ImportError:  # pragma: no cover
+    SuccessThresholdWrapper = None
+
+
+def make_curriculum_env(env_id: str):
+    """Our env with its own success test disabled, wrapped so the trainer can move d_thres."""
+    base = make_env(env_id)
+    thr = get_success_threshold(base)
+    layout = getattr(base.unwrapped, 'layout', None)
+    omega = float(getattr(layout, 'success_reward', 5.0))
+    base.close()
+    if thr is None:
+        raise EnvError(f'{env_id}: no success_threshold to start a curriculum from')
+    inner = make_env(env_id, success_threshold=1e-12)
+    return SuccessThresholdWrapper(inner, thr, omega)
+
+
 def get_success_threshold(env) -> float | None:
+    if SuccessThresholdWrapper is not None and isinstance(env, SuccessThresholdWrapper):
+        return env.success_threshold
     u = env.unwrapped
     for name in ('success_threshold', 'd_thres'):
         v = getattr(u, name, None)
@@ -61,6 +106,9 @@ def get_success_threshold(env) -> float | None:
 
 def set_success_threshold(env, value: float) -> bool:
     """Apply a success threshold to the env; False if the env has no such knob."""
+    if callable(getattr(env, 'set_success_threshold', None)):
+        env.set_success_threshold(float(value))
+        return True
     u = env.unwrapped
     setter = getattr(u, 'set_success_threshold', None)
     if callable(setter):

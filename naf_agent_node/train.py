@@ -220,15 +220,14 @@ def main(argv=None) -> int:
 def _run(args) -> int:
     import torch
     from .agent import CheckpointError, NAFAgent, NonFiniteError
-    from .envutil import EnvError, env_dims, get_success_threshold, make_env
+    from .envutil import EnvError, env_dims, get_success_threshold, make_curriculum_env, make_env
     from .evaluation import evaluate_agent, out_of_domain_test, agent_policy
 
     try:
-        env = make_env(args.env)
         eval_env = make_env(args.env)
     except EnvError as e:
         raise CliError(str(e)) from None
-    obs_dim, act_dim, lo, hi = env_dims(env)
+    obs_dim, act_dim, lo, hi = env_dims(eval_env)
     if args.resume:
         try:
             st = NAFAgent.read_checkpoint(args.resume)
@@ -247,13 +246,17 @@ def _run(args) -> int:
         cfg = load_agent_config(args.config, args.set)
         agent = NAFAgent(obs_dim, act_dim, cfg, seed=args.seed, action_low=lo, action_high=hi)
     torch.set_num_threads(cfg.num_threads)
+    try:
+        env = make_curriculum_env(args.env) if cfg.curriculum else make_env(args.env)
+    except EnvError as e:
+        raise CliError(str(e)) from None
     run_dir = pathlib.Path(args.run_dir or
                            f'runs/{args.env}_s{args.seed}_{time.strftime("%Y%m%d-%H%M%S")}')
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / 'config.json').write_text(json.dumps(
         {'argv': sys.argv, 'env': args.env, 'seed': args.seed, 'steps': args.steps,
          'resume': args.resume, 'config': json.loads(cfg.to_json())}, indent=1))
-    paper_threshold = get_success_threshold(env)
+    paper_threshold = get_success_threshold(eval_env)   # evaluation: the env's own d_thres
     trainer = Trainer(agent, env, run_dir, seed=args.seed, progress=not args.quiet,
                       env_label=args.env)
     try:

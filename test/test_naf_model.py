@@ -142,3 +142,29 @@ def test_config_file_errors(tmp_path):
     with pytest.raises(ConfigError, match='cannot read'):
         load_agent_config(tmp_path / 'missing.yaml')
     assert math.isfinite(AgentConfig.from_json(AgentConfig().to_json()).lr)
+
+
+@pytest.mark.parametrize('kw', [dict(), dict(l_input='as', l_diag='exp'), dict(v_output_relu=True),
+                                dict(loss='huber', huber_delta=0.3), dict(l_preact_clip=0.05),
+                                dict(hidden_mu=[8, 16], hidden_v=[16, 8], hidden_l=[12, 20])])
+@pytest.mark.parametrize('n', [1, 6])
+def test_manual_gradients_match_autograd(kw, n):
+    ag = NAFAgent(3, n, AgentConfig(**kw), seed=2)
+    g = torch.Generator().manual_seed(0)
+    s = torch.rand(32, 3, generator=g) * 0.2 - 0.1
+    a = torch.rand(32, n, generator=g)
+    y = torch.randn(32, generator=g) * 3
+    grads, loss_m, q_m = ag._manual_grads(s, a, y)
+    q, _, _, _ = ag.q_terms(s, a)
+    if ag.config.loss == 'mse':
+        loss = torch.nn.functional.mse_loss(q, y)
+    else:
+        loss = torch.nn.functional.huber_loss(q, y, delta=ag.config.huber_delta)
+    for p in ag.net.parameters():
+        p.grad = None
+    loss.backward()
+    assert torch.allclose(loss_m, loss.detach(), rtol=1e-5, atol=1e-6)
+    assert torch.allclose(q_m, q.detach(), rtol=1e-5, atol=1e-6)
+    for gm, p in zip(grads, ag.net.parameters()):
+        assert gm.shape == p.grad.shape
+        assert torch.allclose(gm, p.grad, rtol=1e-4, atol=1e-6), (gm - p.grad).abs().max()

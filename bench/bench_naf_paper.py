@@ -1,0 +1,220 @@
+"""Benchmark against the paper's table (Abdi et al.: RMSE 1.8/1.5/1.7/2.4 mm after ~100k steps).
+
+    # one run = one algorithm on one env, results as JSON in bench/results/
+    .venv/bin/python bench/bench_naf_paper.py --algo naf --env point2d_6 --steps 100000
+    .venv/bin/python bench/bench_naf_paper.py --algo sac --env point2d_6 --steps 20000
+    .venv/bin/python bench/bench_naf_paper.py --algo td3 --env point2d_6 --steps 20000
+    .venv/bin/python bench/bench_naf_paper.py --algo static --env point2d_6
+    .venv/bin/python bench/bench_naf_paper.py --algo random --env point2d_6
+    # the table of everything in bench/results/
+    .venv/bin/python bench/bench_naf_paper.py --report
+
+NAF uses config/agent.yaml (one hyper-parameter set for all envs; ``--set`` to deviate, which
+is then recorded). SAC/TD3 are Stable-Baselines3 defaults (MlpPolicy, one gradient step per
+env step; bench/requirements-bench.txt). Every ``--eval-every`` steps a quick evaluation
+(``--quick-episodes``, noise off, the env's own d_thres) gives the RMSE curve and "env steps to
+reach the paper's figure"; the final evaluation uses ``--eval-episodes`` (500) episodes with
+the same seeds for every algorithm. Distances are reported in mm.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+PAPER_RMSE_MM = {'point2d_6': 1.8, 'point2d_14': 1.5, 'point2d_24': 1.7, 'point3d_8': 2.4}
+RESULTS = ROOT / 'bench' / 'results'
+EVAL_SEED = 10_000
+
+
+def _eval(env, policy, episodes):
+    from naf_agent_node.evaluation import run_episodes
+    from naf_agent_node.envutil import get_success_threshold
+    t = time.perf_counter()
+    res = run_episodes(env, policy, episodes, seed=EVAL_SEED)
+    s = res.summary(get_success_threshold(env))
+    out = {k: (v * 1000 if k in ('rmse', 'mean', 'median', 'p95', 'max') else v)
+           for k, v in s.items()}
+    out['eval_wall_s'] = time.perf_counter() - t
+    return out
+
+
+def run_naf(args, env, eval_env):
+    import torch
+    from naf_agent_node.agent import NAFAgent
+    from naf_agent_node.config import load_agent_config
+    from naf_agent_node.envutil import env_dims, make_curriculum_env
+    from naf_agent_node.evaluation import agent_policy
+    from naf_agent_node.train import Trainer
+    cfg = load_agent_config(args.config, args.set)
+    torch.set_num_threads(cfg.num_threads)
+    if cfg.curriculum:
+        env = make_curriculum_env(args.env)
+    d, n, lo, hi = env_dims(eval_env)
+    agent = NAFAgent(d, n, cfg, seed=args.seed, action_low=lo, action_high=hi)
+    run_dir = pathlib.Path(args.run_dir) if args.run_dir else None
+    if run_dir:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    tr = Trainer(agent, env, run_dir, seed=args.seed, progress=False, checkpoint_interval=0)
+    curve, train_wall = [], 0.0
+    k = args.eval_every
+    while agent.total_steps < args.steps:
+        goal = min(args.steps, (agent.total_steps // k + 1) * k)
+        tr.run(goal)
+        train_wall += tr.wall
+        if agent.total_steps < args.steps:
+            q = _eval(eval_env, agent_policy(agent), args.quick_episodes)
+            curve.append({'steps': agent.total_steps, 'train_wall_s': train_wall,
+                          'rmse_mm': q['rmse'], 'success_rate': q['success_rate']})
+            print(json.dumps(curve[-1]), flush=True)
+    final = _eval(eval_env, agent_policy(agent), args.eval_episodes)
+    curve.append({'steps': agent.total_steps, 'train_wall_s': train_wall,
+                  'rmse_mm': final['rmse'], 'success_rate': final['success_rate']})
+    return {'config': json.loads(cfg.to_json()), 'overrides': args.set, 'curve': curve,
+            'final': final, 'train_wall_s': train_wall,
+            'train_steps_per_s': agent.total_steps / max(train_wall, 1e-9),
+            'final_curriculum_threshold_mm': (None if agent.success_threshold is None
+                                              else agent.success_threshold * 1000)}
+
+
+def run_sb3(args, env, eval_env):
+    import torch
+    torch.set_num_threads(1)
+    import stable_baselines3 as sb3
+    from stable_baselines3.common.callbacks import BaseCallback
+    algo = {'sac': sb3.SAC, 'td3': sb3.TD3}[args.algo]
+    kw = {}
+    if args.algo == 'td3':
+        from stable_baselines3.common.noise import NormalActionNoise
+        n = env.action_space.shape[0]
+        kw['action_noise'] = NormalActionNoise(np.zeros(n), 0.1 * np.ones(n))
+    model = algo('MlpPolicy', env, seed=args.seed, verbose=0, device='cpu', **kw)
+    curve = []
+    state = {'train_wall': 0.0, 't0': None}
+
+    def policy(obs):
+        return model.predict(obs, deterministic=True)[0]
+
+    class Cb(BaseCallback):
+        def _on_step(self):
+            if self.num_timesteps % args.eval_every == 0 and self.num_timesteps < args.steps:
+                state['train_wall'] += time.perf_counter() - state['t0']
+                q = _eval(eval_env, policy, args.quick_episodes)
+                curve.append({'steps': self.num_timesteps, 'train_wall_s': state['train_wall'],
+                              'rmse_mm': q['rmse'], 'success_rate': q['success_rate']})
+                print(json.dumps(curve[-1]), flush=True)
+                state['t0'] = time.perf_counter()
+            return True
+
+    state['t0'] = time.perf_counter()
+    model.learn(total_timesteps=args.steps, callback=Cb())
+    state['train_wall'] += time.perf_counter() - state['t0']
+    final = _eval(eval_env, policy, args.eval_episodes)
+    curve.append({'steps': args.steps, 'train_wall_s': state['train_wall'],
+                  'rmse_mm': final['rmse'], 'success_rate': final['success_rate']})
+    return {'sb3_version': sb3.__version__, 'curve': curve, 'final': final,
+            'train_wall_s': state['train_wall'],
+            'train_steps_per_s': args.steps / max(state['train_wall'], 1e-9),
+            'hyper_parameters': 'SB3 defaults' + (', N(0, 0.1) action noise' if args.algo == 'td3'
+                                                  else '')}
+
+
+def run_static(args, env, eval_env):
+    from muscle_sim_node.static_opt import StaticOptimizationController
+    ctl = StaticOptimizationController(eval_env.unwrapped.layout)
+    cache = {}
+
+    def policy(obs):
+        key = tuple(np.round(np.asarray(obs, dtype=np.float64), 9))
+        if key not in cache:
+            cache.clear()
+            cache[key] = np.asarray(ctl.excitation(np.asarray(obs, dtype=np.float64)),
+                                    dtype=np.float32)
+        return cache[key]
+    return {'final': _eval(eval_env, policy, args.eval_episodes)}
+
+
+def run_random(args, env, eval_env):
+    from naf_agent_node.evaluation import random_policy
+    return {'final': _eval(eval_env, random_policy(eval_env.action_space, args.seed),
+                           args.eval_episodes)}
+
+
+def steps_to_reach(curve, target_mm):
+    for c in curve:
+        if c['rmse_mm'] <= target_mm:
+            return c['steps'], c.get('train_wall_s')
+    return None, None
+
+
+def report(paths=None):
+    rows = []
+    for p in sorted(paths or RESULTS.glob('*.json')):
+        try:
+            rows.append(json.loads(p.read_text()))
+        except ValueError:
+            pass
+    lines = ['| env | algo | steps | RMSE mm | mean mm | p95 mm | success | steps to paper RMSE '
+             '| train wall s | steps/s | paper mm | file |', '|' + '---|' * 12]
+    for r in rows:
+        f = r['final']
+        reach = r.get('steps_to_paper')
+        lines.append(f"| {r['env']} | {r['algo']}{' ' + r['tag'] if r.get('tag') else ''} | "
+                     f"{r.get('steps', '-')} | {f['rmse']:.2f} | {f['mean']:.2f} | {f['p95']:.2f} | "
+                     f"{f['success_rate']:.3f} | {reach if reach is not None else 'not reached'} | "
+                     f"{r.get('train_wall_s', 0):.0f} | {r.get('train_steps_per_s', 0):.0f} | "
+                     f"{PAPER_RMSE_MM.get(r['env'], '-')} | {r.get('file', '')} |")
+    return '\n'.join(lines)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument('--algo', choices=['naf', 'sac', 'td3', 'static', 'random'])
+    p.add_argument('--env', default='point2d_6')
+    p.add_argument('--steps', type=int, default=100_000)
+    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--config', default=None)
+    p.add_argument('--set', action='append', default=[])
+    p.add_argument('--eval-every', type=int, default=10_000)
+    p.add_argument('--quick-episodes', type=int, default=100)
+    p.add_argument('--eval-episodes', type=int, default=500)
+    p.add_argument('--run-dir', default=None)
+    p.add_argument('--tag', default='')
+    p.add_argument('--out', default=None)
+    p.add_argument('--report', action='store_true')
+    args = p.parse_args()
+    if args.report:
+        print(report())
+        return
+    if args.algo is None:
+        p.error('--algo is required (or --report)')
+    from naf_agent_node.envutil import make_env
+    env, eval_env = make_env(args.env), make_env(args.env)
+    t = time.perf_counter()
+    res = {'naf': run_naf, 'sac': run_sb3, 'td3': run_sb3, 'static': run_static,
+           'random': run_random}[args.algo](args, env, eval_env)
+    res.update({'env': args.env, 'algo': args.algo, 'seed': args.seed, 'tag': args.tag,
+                'steps': args.steps if args.algo in ('naf', 'sac', 'td3') else 0,
+                'paper_rmse_mm': PAPER_RMSE_MM.get(args.env), 'total_wall_s': time.perf_counter() - t,
+                'command': ' '.join(sys.argv)})
+    if 'curve' in res:
+        res['steps_to_paper'], res['wall_to_paper_s'] = steps_to_reach(res['curve'],
+                                                                       PAPER_RMSE_MM[args.env])
+        res['steps_to_1mm'], _ = steps_to_reach(res['curve'], 1.0)
+    name = args.out or str(RESULTS / f"{args.env}_{args.algo}{'_' + args.tag if args.tag else ''}"
+                                      f"_s{args.seed}.json")
+    res['file'] = pathlib.Path(name).name
+    pathlib.Path(name).parent.mkdir(parents=True, exist_ok=True)
+    pathlib.Path(name).write_text(json.dumps(res, indent=1))
+    print(json.dumps({k: v for k, v in res.items() if k not in ('config', 'curve')}, indent=1))
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,178 @@
+"""NAF training speed: one gradient update per env step, in-process, one thread.
+
+    .venv/bin/python bench/bench_naf_speed.py [--steps 3000] [--envs point2d_6 point2d_24]
+        [--profile] [--out bench/results/speed.json]
+
+Reports, per env:
+  - env only: env.step() with random actions (steps/s): the simulator's own ceiling;
+  - update only (us per update, batch 32) for three implementations:
+      naive    -- a straightforward NAF: three nn.Sequential nets, P = L L^T formed,
+                  torch.optim.Adam.step(), zero_grad(), autograd (the "before");
+      autograd -- this package's fused block-diagonal net, numpy sampling/target, fused Adam
+                  kernel called directly, autograd backward (backward=autograd);
+      manual   -- the same with hand-written gradients (backward=manual, the default);
+  - full training loop (act + env.step + observe + update, as naf_agent_node.train does)
+    in steps/s for the default config.
+With --profile, the torch.profiler top ops of naive vs manual are printed ("before/after").
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+torch.set_num_threads(1)
+
+from naf_agent_node.agent import NAFAgent  # noqa: E402
+from naf_agent_node.config import AgentConfig  # noqa: E402
+from naf_agent_node.envutil import env_dims, make_env  # noqa: E402
+
+
+class NaiveNAF:
+    """The textbook implementation, for the 'before' figure."""
+
+    def __init__(self, d, n, hidden=32, lr=0.01):
+        def mlp(out):
+            return torch.nn.Sequential(torch.nn.Linear(d, hidden), torch.nn.ReLU(),
+                                       torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+                                       torch.nn.Linear(hidden, out))
+        self.n = n
+        self.mu, self.v, self.l = mlp(n), mlp(1), mlp(n * (n + 1) // 2)
+        self.v_target = mlp(1)
+        self.v_target.load_state_dict(self.v.state_dict())
+        self.params = [*self.mu.parameters(), *self.v.parameters(), *self.l.parameters()]
+        self.opt = torch.optim.Adam(self.params, lr=lr)
+        self.tril = torch.tril_indices(n, n)
+        self.buf = torch.zeros(50000, 2 * d + n + 2)
+        self.size = 1000
+        self.d = d
+
+    def update(self):
+        d, n = self.d, self.n
+        idx = torch.randint(self.size, (32,))
+        b = self.buf[idx]
+        s, a, r, nd, s2 = b[:, :d], b[:, d:d + n], b[:, d + n], b[:, d + n + 1], b[:, d + n + 2:]
+        with torch.no_grad():
+            y = r + 0.99 * nd * self.v_target(s2).squeeze(1)
+        mu = torch.sigmoid(0.1 * self.mu(s))
+        lv = self.l(s)
+        L = torch.zeros(32, n, n)
+        L[:, self.tril[0], self.tril[1]] = lv
+        diag = torch.diagonal(L, dim1=1, dim2=2)
+        L = L - torch.diag_embed(diag) + torch.diag_embed(torch.exp(diag) + 1e-4)
+        P = L @ L.transpose(1, 2)
+        dl = (a - mu).unsqueeze(2)
+        adv = -0.5 * (dl.transpose(1, 2) @ P @ dl).reshape(-1)
+        q = self.v(s).squeeze(1) + adv
+        loss = torch.nn.functional.mse_loss(q, y)
+        self.opt.zero_grad()
+        loss.backward()
+        self.opt.step()
+        return loss.item()
+
+
+def _filled_agent(d, n, backward, lo=0.0, hi=1.0):
+    ag = NAFAgent(d, n, AgentConfig(backward=backward), seed=0, action_low=lo, action_high=hi)
+    rng = np.random.default_rng(0)
+    for i in range(1000):
+        o = rng.uniform(-0.05, 0.05, d)
+        ag.observe(o, ag.act(o, True), float(rng.choice([-1.0, 0.5, 5.0])), o, False)
+        if i % 100 == 99:
+            ag.end_episode()
+    return ag
+
+
+def time_updates(fn, n=1000, warm=100):
+    for _ in range(warm):
+        fn()
+    t = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t) / n * 1e6
+
+
+def env_only(env, steps):
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    n = env.action_space.shape[0]
+    t = time.perf_counter()
+    for _ in range(steps):
+        _, _, te, tr, _ = env.step(rng.random(n).astype(np.float32))
+        if te or tr:
+            env.reset()
+    return steps / (time.perf_counter() - t)
+
+
+def train_loop(env, ag, steps):
+    """The trainer's inner loop (naf_agent_node.train.Trainer.run without logging)."""
+    obs, _ = env.reset(seed=0)
+    act, observe, update, step = ag.act, ag.observe, ag.update, env.step
+    t = time.perf_counter()
+    for _ in range(steps):
+        a = act(obs, True)
+        obs2, r, term, trunc, info = step(a)
+        observe(obs, a, r, obs2, term)
+        update()
+        obs = obs2
+        if term or trunc:
+            ag.end_episode(success=bool(info.get('success')))
+            obs, _ = env.reset()
+    return steps / (time.perf_counter() - t)
+
+
+def profile_table(fn, n=200, rows=12):
+    from torch.profiler import ProfilerActivity, profile
+    for _ in range(20):
+        fn()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(n):
+            fn()
+    return prof.key_averages().table(sort_by='self_cpu_time_total', row_limit=rows)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument('--steps', type=int, default=3000)
+    p.add_argument('--envs', nargs='+', default=['point2d_6', 'point2d_24'])
+    p.add_argument('--profile', action='store_true')
+    p.add_argument('--out', default=None)
+    args = p.parse_args()
+    results = {'torch': torch.__version__, 'threads': torch.get_num_threads(), 'envs': {}}
+    for eid in args.envs:
+        env = make_env(eid)
+        d, n, lo, hi = env_dims(env)
+        r = {'obs_dim': d, 'act_dim': n}
+        r['env_only_steps_per_s'] = env_only(env, args.steps)
+        naive = NaiveNAF(d, n)
+        r['update_us_naive'] = time_updates(naive.update)
+        for bw in ('autograd', 'manual'):
+            ag = _filled_agent(d, n, bw, lo, hi)
+            r[f'update_us_{bw}'] = time_updates(ag.update)
+            r[f'act_us_{bw}'] = time_updates(lambda: ag.act(np.zeros(d, np.float32), True))
+        ag = NAFAgent(d, n, AgentConfig(), seed=0, action_low=lo, action_high=hi)
+        train_loop(env, ag, 300)     # warm-up (no updates yet)
+        r['train_steps_per_s'] = train_loop(env, ag, args.steps)
+        r['train_steps'] = args.steps
+        results['envs'][eid] = r
+        print(eid, json.dumps({k: round(v, 1) if isinstance(v, float) else v for k, v in r.items()}),
+              flush=True)
+        if args.profile:
+            print(f'--- profile BEFORE (naive), {eid} ---')
+            print(profile_table(naive.update))
+            print(f'--- profile AFTER (manual), {eid} ---')
+            print(profile_table(_filled_agent(d, n, 'manual', lo, hi).update))
+        env.close()
+    if args.out:
+        out = pathlib.Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(results, indent=1))
+
+
+if __name__ == '__main__':
+    main()
