@@ -32,20 +32,27 @@ class EpisodeDoneError(RuntimeError):
     """step() called on an episode that is finished (terminal or truncated) or not started."""
 
 
+#: Distance decreases smaller than this (m) are rounding drift, not progress (MuscleTask).
+MIN_DECREASE = 1e-9
+
+
 def reward(prev_distance: float, new_distance: float, step_index: int, threshold: float,
-           success_reward: float):
+           success_reward: float, min_decrease: float = 0.0):
     """The paper's reward (eq. 6) for the move from prev_distance to new_distance (m).
 
     Returns (reward, terminal):
-      new_distance <= threshold       -> (success_reward, True)
-      new_distance <  prev_distance   -> (1 / step_index, False)   step_index t counts from 1
-      otherwise (no decrease)         -> (-1, False)
+      new_distance <= threshold                      -> (success_reward, True)
+      new_distance <  prev_distance - min_decrease   -> (1 / step_index, False)  t counts from 1
+      otherwise (no decrease)                        -> (-1, False)
+
+    MuscleTask passes min_decrease = MIN_DECREASE (1 nm) so that a point mass held still does
+    not collect 1/t for floating-point drift of 1e-18 m; 0 is the paper's strict rule.
     """
     if step_index < 1:
         raise ValueError(f'step_index counts from 1, got {step_index}')
     if new_distance <= threshold:
         return float(success_reward), True
-    if new_distance < prev_distance:
+    if new_distance < prev_distance - min_decrease:
         return 1.0 / step_index, False
     return -1.0, False
 
@@ -174,7 +181,7 @@ class MuscleTask:
         new = float(np.linalg.norm(p - self._target))
         lay = self._layout
         r, terminal = reward(self._distance, new, self._step, lay.success_threshold,
-                             lay.success_reward)
+                             lay.success_reward, MIN_DECREASE)
         truncated = (not terminal) and self._step >= lay.max_episode_steps
         self._distance = new
         self._done = terminal or truncated

@@ -1,0 +1,170 @@
+"""The reward rule and MuscleTask's episode logic (shared by the Gymnasium env and the ROS node)."""
+import numpy as np
+import pytest
+
+from muscle_sim_node.muscles import ExcitationError
+from muscle_sim_node.static_opt import StaticOptimizationController
+from muscle_sim_node.task import EpisodeDoneError, MuscleTask, StepResult, reward
+
+
+@pytest.mark.parametrize('prev, new, t, expected', [
+    (0.02, 0.019, 1, (1.0, False)),        # decreased: 1/t
+    (0.02, 0.019, 4, (0.25, False)),
+    (0.02, 0.02, 3, (-1.0, False)),        # equal counts as not decreased
+    (0.02, 0.03, 3, (-1.0, False)),        # increased
+    (0.02, 0.005, 7, (5.0, True)),         # on the threshold: success (<=)
+    (0.02, 0.001, 7, (5.0, True)),
+    (0.004, 0.0045, 2, (5.0, True)),       # inside the threshold even though it grew
+    (0.0051, 0.00501, 200, (1 / 200, False)),
+])
+def test_reward_rule(prev, new, t, expected):
+    r, terminal = reward(prev, new, t, 0.005, 5.0)
+    assert (r, terminal) == pytest.approx(expected)
+    assert isinstance(terminal, bool)
+
+
+def test_reward_ignores_rounding_drift_when_asked():
+    assert reward(0.02, 0.02 - 1e-12, 2, 0.005, 5.0) == (0.5, False)            # paper: strict
+    assert reward(0.02, 0.02 - 1e-12, 2, 0.005, 5.0, min_decrease=1e-9) == (-1.0, False)
+    assert reward(0.02, 0.02 - 1e-8, 2, 0.005, 5.0, min_decrease=1e-9) == (0.5, False)
+
+
+def test_reward_uses_given_threshold_and_omega():
+    assert reward(0.1, 0.009, 1, 0.01, 2.5) == (2.5, True)
+    with pytest.raises(ValueError):
+        reward(0.1, 0.05, 0, 0.01, 5.0)
+
+
+@pytest.fixture(scope='module')
+def task():
+    t = MuscleTask('point2d_6', seed=11)
+    yield t
+    t.close()
+
+
+def test_episode_flow(task):
+    n = task.num_muscles
+    r0 = task.reset()
+    assert isinstance(r0, StepResult)
+    first = r0.episode
+    assert r0.step == 0 and r0.reward == 0.0 and not r0.terminal and not r0.truncated
+    assert r0.excitation.shape == (0,) and r0.muscle_force.shape == (n,)
+    assert r0.target.shape == (3,) and r0.target[1] == 0.0 and task.domain.contains(r0.target)
+    assert r0.distance == pytest.approx(np.linalg.norm(r0.point_mass - r0.target))
+    assert task.step_index == 0 and not task.done
+    t0 = r0.sim_time
+    r1 = task.step(np.full(n, 0.2))
+    assert r1.step == 1 and task.step_index == 1 and r1.episode == first
+    assert r1.excitation.tolist() == [0.2] * n
+    assert r1.sim_time == pytest.approx(t0 + task.layout.control_period)
+    assert r1.reward in (-1.0, 1.0, 5.0)
+    r2 = task.reset()
+    assert r2.episode == first + 1
+
+
+def test_episode_counter_starts_at_zero():
+    t = MuscleTask('point2d_6', seed=0)
+    try:
+        assert t.episode == -1 and t.done
+        with pytest.raises(EpisodeDoneError, match='reset'):
+            t.step(np.zeros(6))
+        assert t.reset().episode == 0 and t.episode == 0
+        assert t.reset().episode == 1
+    finally:
+        t.close()
+
+
+def test_truncation_is_not_terminal():
+    from muscle_sim_node.layout import load_layout
+    t = MuscleTask(load_layout('point2d_6', max_episode_steps=3), seed=1)
+    try:
+        t.reset(target=[0.03, 0.0, 0.0])
+        results = [t.step(np.zeros(6)) for _ in range(3)]   # zero excitation: stays at rest
+        assert [r.truncated for r in results] == [False, False, True]
+        assert not any(r.terminal for r in results)
+        assert [r.reward for r in results] == [-1.0, -1.0, -1.0]
+        assert t.done
+        with pytest.raises(EpisodeDoneError, match='finished'):
+            t.step(np.zeros(6))
+    finally:
+        t.close()
+
+
+def test_success_is_terminal_with_static_optimisation(task):
+    ctl = StaticOptimizationController(task.layout, task.domain)
+    r = task.reset()
+    a = ctl.excitation(r.target)
+    rewards = []
+    while not task.done:
+        r = task.step(a)
+        rewards.append(r.reward)
+    assert r.terminal and not r.truncated and r.distance <= task.layout.success_threshold
+    assert rewards[-1] == 5.0
+    with pytest.raises(EpisodeDoneError):
+        task.step(a)
+
+
+def test_step_validates_excitation(task):
+    task.reset()
+    with pytest.raises(ExcitationError, match='length'):
+        task.step(np.zeros(5))
+    with pytest.raises(ExcitationError):
+        task.step([0.1, np.nan, 0, 0, 0, 0])
+    assert task.step_index == 0          # rejected input does not advance
+    r = task.step([2.0, -1.0, 0.5, 0.5, 0.5, 0.5])
+    assert r.excitation.tolist() == [1.0, 0.0, 0.5, 0.5, 0.5, 0.5]
+
+
+def test_given_targets_including_out_of_domain(task):
+    r = task.reset(target=[0.01, 0.3, -0.02])            # 2D: y projected onto the plane
+    assert r.target.tolist() == [0.01, 0.0, -0.02]
+    far = task.reset(target=[0.09, 0.0, 0.0])             # unreachable: allowed
+    assert not task.domain.contains(far.target)
+    ctl = StaticOptimizationController(task.layout, task.domain)
+    a = ctl.excitation(far.target)
+    for _ in range(5):
+        res = task.step(a)
+    closest = task.domain.closest_reachable(far.target)
+    assert np.linalg.norm(res.point_mass - closest) < 1e-4
+    for bad in ([0.0, 0.0], [np.inf, 0, 0], [np.nan, 0, 0]):
+        with pytest.raises(ValueError):
+            task.reset(target=bad)
+
+
+def test_point_mass_reset_modes():
+    from muscle_sim_node.layout import load_layout
+    for keep in (False, True):
+        t = MuscleTask(load_layout('point2d_6', reset_point_mass=not keep), seed=2)
+        try:
+            first = t.reset()
+            assert first.point_mass == pytest.approx(t.world.rest)
+            for _ in range(3):
+                moved = t.step(np.array([1.0, 1.0, 0, 0, 0, 0]))
+            again = t.reset()
+            if keep:   # the original code: P stays where the last episode left it
+                assert again.point_mass == pytest.approx(moved.point_mass)
+                assert np.linalg.norm(again.point_mass - t.world.rest) > 0.01
+            else:
+                assert again.point_mass == pytest.approx(t.world.rest)
+            forced = t.reset(reset_point_mass=True)
+            assert forced.point_mass == pytest.approx(t.world.rest)
+        finally:
+            t.close()
+
+
+def test_seeded_tasks_are_reproducible():
+    a, b = MuscleTask('point2d_14', seed=7), MuscleTask('point2d_14', seed=7)
+    c = MuscleTask('point2d_14', seed=8)
+    try:
+        ta = [a.reset().target for _ in range(3)]
+        tb = [b.reset().target for _ in range(3)]
+        tc = [c.reset().target for _ in range(3)]
+        assert np.array_equal(ta, tb) and not np.array_equal(ta, tc)
+        rng = np.random.default_rng(0)
+        for _ in range(5):
+            x = rng.uniform(0, 1, 14)
+            ra, rb = a.step(x), b.step(x)
+            assert np.array_equal(ra.point_mass, rb.point_mass) and ra.reward == rb.reward
+    finally:
+        for t in (a, b, c):
+            t.close()
