@@ -217,7 +217,9 @@ class EpisodeRecorder(Node):
         return 0
 
     def _bag_name(self, key):
-        if self.split == 'episode':
+        if key < 0:
+            name = f'{self.run_name}_noepisode'
+        elif self.split == 'episode':
             name = f'{self.run_name}_ep{key:06d}'
         elif self.split == 'episodes':
             first = key * self.per_bag
@@ -291,16 +293,21 @@ class EpisodeRecorder(Node):
             else:  # before the first episode start (or no step_feedback recorded at all)
                 episode = self.last_episode if not self.episode_starts else \
                     self.episode_starts[0][1]
-        if episode is None:  # nothing says which episode yet: keep for the first bag
-            if len(self.pending) < PENDING_LIMIT:
+        if episode is None and self.split != 'run':
+            # Nothing says which episode yet: keep for the first episode's bag; past
+            # PENDING_LIMIT (no episode stream at all) write a '<run>_noepisode' bag.
+            if -1 not in self.bags and len(self.pending) < PENDING_LIMIT:
                 self.pending.append((topic, stamp, data))
-            return
-        key = self._key(episode)
+                return
+            key = -1
+        else:
+            key = self._key(episode or 0)
         bag = self.bags.get(key)
         if bag is None:
             bag = self._open_bag(key, stamp)
         self._write(bag, topic, stamp, data)
-        bag.episodes.add(episode)
+        if episode is not None:
+            bag.episodes.add(episode)
         if type_name.endswith('/EpisodeSummary'):
             self.summarized.add(episode)
             if self.split == 'episode' or (
@@ -326,8 +333,11 @@ class EpisodeRecorder(Node):
         self.get_logger().info(f'closed bag {bag.path} ({bag.count} messages)')
 
     def close_all(self):
-        if self.pending and not self.bags:  # messages but never an episode number
-            self._open_bag(-1 if self.split != 'run' else 0, self.pending[0][1])
+        if self.pending:  # messages but never an episode number
+            bag = self.bags.get(-1) or self._open_bag(-1, self.pending[0][1])
+            for item in self.pending:
+                self._write(bag, *item)
+            self.pending.clear()
         for key in list(self.bags):
             self._close(key)
         total = sum(self.received.values())
