@@ -258,48 +258,53 @@ class MuscleWorld:
         h2 = h * h
         base = m + h * c
         ratio = m / h
+        einsum, sqrt, maximum, array = np.einsum, np.sqrt, np.maximum, np.array
         for _ in range(n):
             pos = get_pos(body, physicsClientId=cid)[0]
             vel = get_vel(body, physicsClientId=cid)[0]
             if planar:
-                x = np.array((pos[0], pos[2]))
-                v = np.array((vel[0], vel[2]))
+                v0, v1 = vel[0], vel[2]
+                d = anchors - array((pos[0], pos[2]))   # P -> anchor, (N, 2)
+                v = array((v0, v1))
             else:
-                x = np.array(pos)
-                v = np.array(vel)
-            d = anchors - x                          # P -> anchor, (N, dim)
-            lengths = np.sqrt(np.einsum('ij,ij->i', d, d))
+                v0, v1, v2 = vel
+                d = anchors - array(pos)
+                v = array(vel)
+            lengths = sqrt(einsum('ij,ij->i', d, d))
             q = 1.0 / lengths
             t, k = kernel(lengths)
-            dvq = (d @ v) * q                       # u . v = -dl/dt
+            dvq = (d @ v) * q                        # u . v = -dl/dt
             if has_damping:
                 t = t - damping * dvq
             tq = t * q                               # T / l: force = sum (T/l) d
-            fx = tq @ d
             if clamp:
-                g = np.maximum(tq, 0.0)
-                kk = np.maximum(k, 0.0) - g
+                g = maximum(tq, 0.0)
+                kk = maximum(k, 0.0) - g
             else:
                 g = tq
                 kk = k - g
-            gs = g.sum()
-            # K v = -sum kk (u.v) u - gs v;  A = (m + h c + h^2 gs) I + sum w u u^T
-            kv = ((kk * dvq) * q) @ d
-            w = h2 * kk
-            if has_damping:
-                w = w + h * damping
-            amat = ((w * q * q)[:, None] * d).T @ d
+            gs = float(g.sum())
+            # f = sum (T/l) d - c v;  K v = -sum kk (u.v) u - gs v
+            # A = (m + h c + h^2 gs) I + sum w u u^T,  w = h^2 kk (+ h d_m)
+            w = kk * h2 if not has_damping else kk * h2 + h * damping
+            fk = (tq, (kk * dvq) * q) @ d             # rows: sum (T/l) d, sum kk (u.v) u
+            am = ((w * q * q)[:, None] * d).T @ d
             diag = base + h2 * gs
-            r = (h * (fx - c * v - h * kv - h * gs * v)).tolist()
-            am = amat.tolist()
+            (f0, f1, *f2), (k0, k1, *k2) = fk.tolist()
+            cg = c + h * gs
             if planar:
-                a00 = am[0][0] + diag
-                a01 = am[0][1]
-                a11 = am[1][1] + diag
+                r0 = h * (f0 - cg * v0 - h * k0)
+                r1 = h * (f1 - cg * v1 - h * k1)
+                (a00, a01), (_, a11) = am.tolist()
+                a00 += diag
+                a11 += diag
                 s = ratio / (a00 * a11 - a01 * a01)
-                force = ((a11 * r[0] - a01 * r[1]) * s, 0.0, (a00 * r[1] - a01 * r[0]) * s)
+                force = ((a11 * r0 - a01 * r1) * s, 0.0, (a00 * r1 - a01 * r0) * s)
             else:
-                (a00, a01, a02), (_, a11, a12), (_, _, a22) = am
+                r0 = h * (f0 - cg * v0 - h * k0)
+                r1 = h * (f1 - cg * v1 - h * k1)
+                r2 = h * (f2[0] - cg * v2 - h * k2[0])
+                (a00, a01, a02), (_, a11, a12), (_, _, a22) = am.tolist()
                 a00 += diag
                 a11 += diag
                 a22 += diag
@@ -310,7 +315,6 @@ class MuscleWorld:
                 c12 = a01 * a02 - a00 * a12
                 c22 = a00 * a11 - a01 * a01
                 s = ratio / (a00 * c00 + a01 * c01 + a02 * c02)
-                r0, r1, r2 = r
                 force = ((c00 * r0 + c01 * r1 + c02 * r2) * s,
                          (c01 * r0 + c11 * r1 + c12 * r2) * s,
                          (c02 * r0 + c12 * r1 + c22 * r2) * s)
