@@ -66,9 +66,7 @@ class MotionDomain:
             cached = self._ray_cast(rays)
             _CACHE[key] = cached
         self.directions, self.radii = cached
-        pts = self.boundary_points()
-        self.domain_min = pts.min(axis=0)
-        self.domain_max = pts.max(axis=0)
+        self.domain_min, self.domain_max = self._refined_bounds()
         if self.dimension == 2:
             self.domain_min[1] = self.domain_max[1] = 0.0
         self._box_lo = self.domain_min - 1e-3
@@ -140,6 +138,39 @@ class MotionDomain:
             lo = np.where(inside, mid, lo)
             hi = np.where(inside, hi, mid)
         return lo
+
+    def _refined_bounds(self):
+        """Axis-aligned extremes of the boundary: the best ray per axis and sign, refined by a
+        few rounds of local ray casts around it (vectorised; about 0.01 mm or better)."""
+        pts = self.boundary_points()
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        spacing = 2 * math.pi / len(self.radii) if self.dimension == 2 else \
+            math.sqrt(4 * math.pi / len(self.radii))
+        offsets = np.linspace(-2, 2, 5)
+        for axis in self._axes:
+            for sign in (-1.0, 1.0):
+                best = self.directions[int(np.argmax(sign * pts[:, axis]))]
+                step = spacing
+                for _ in range(5):
+                    t1 = np.cross(best, [0.0, 1.0, 0.0] if self.dimension == 2 or abs(best[1]) < 0.9
+                                  else [1.0, 0.0, 0.0])
+                    t1 /= np.linalg.norm(t1)
+                    if self.dimension == 2:
+                        cand = best + step * offsets[:, None] * t1
+                    else:
+                        t2 = np.cross(best, t1)
+                        a, b = np.meshgrid(offsets, offsets)
+                        cand = best + step * (a.ravel()[:, None] * t1 + b.ravel()[:, None] * t2)
+                    cand /= np.linalg.norm(cand, axis=1, keepdims=True)
+                    values = self.rest[axis] + self._radii(cand) * cand[:, axis]
+                    k = int(np.argmax(sign * values))
+                    best = cand[k]
+                    if sign > 0:
+                        hi[axis] = max(hi[axis], values[k])
+                    else:
+                        lo[axis] = min(lo[axis], values[k])
+                    step /= 2.5
+        return lo, hi
 
     def boundary_points(self) -> np.ndarray:
         return self.rest + self.radii[:, None] * self.directions
@@ -227,3 +258,30 @@ class MotionDomain:
 
 def domain_for(layout: Layout) -> MotionDomain:
     return MotionDomain(layout)
+
+
+def main(argv=None):
+    """Print each layout's motion domain: reach, bounds, size, success-region share."""
+    import argparse
+    import time
+    from .layout import PAPER_ENVS, load_layout
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument('--envs', nargs='+', default=list(PAPER_ENVS))
+    args = ap.parse_args(argv)
+    print(f'{"env":<18} {"reach cm (min-max)":>18} {"domain_max (cm)":>24} {"size":>14} '
+          f'{"d_thres mm":>10} {"share":>8} {"build s":>7}')
+    for name in args.envs:
+        lay = load_layout(name)
+        t = time.perf_counter()
+        d = MotionDomain(lay)
+        built = time.perf_counter() - t
+        unit = 'cm^2' if d.dimension == 2 else 'cm^3'
+        size = d.measure * (1e4 if d.dimension == 2 else 1e6)
+        hi = ', '.join(f'{v * 100:.2f}' for v in d.domain_max)
+        print(f'{name:<18} {d.radii.min() * 100:>8.3f} - {d.radii.max() * 100:<7.3f} '
+              f'{"(" + hi + ")":>24} {size:>9.2f} {unit} {lay.success_threshold * 1e3:>10.1f} '
+              f'{d.success_share:>8.3%} {built:>7.2f}')
+
+
+if __name__ == '__main__':
+    main()

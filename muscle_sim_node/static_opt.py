@@ -83,3 +83,55 @@ class StaticOptimizationController:
     def __call__(self, observation) -> np.ndarray:
         """Env policy: the observation is the target; returns a float32 action."""
         return self.excitation(np.asarray(observation, dtype=np.float64)).astype(np.float32)
+
+
+def evaluate(name: str, episodes: int = 500, seed: int = 0) -> dict:
+    """Run the controller for `episodes` episodes of the env (targets uniform over the domain,
+    reset(seed=seed) first): final distances (m) at episode end (terminal on success, as for
+    the paper's RMSE), plus the steady-state error after holding the excitation 1 s more."""
+    from .envs import make_env
+    env = make_env(name)
+    ctl = StaticOptimizationController(env.layout, env.domain)
+    final, steady, steps, successes = [], [], [], 0
+    try:
+        obs, _ = env.reset(seed=seed)
+        for _ in range(episodes):
+            action = ctl(obs)
+            while True:
+                obs_next, _, terminated, truncated, info = env.step(action)
+                if terminated or truncated:
+                    break
+            final.append(info['distance'])
+            steps.append(info['step'])
+            successes += bool(terminated)
+            world = env.task.world
+            world.advance(round(1.0 / world.substep))
+            steady.append(float(np.linalg.norm(world.position - env.task.target)))
+            obs, _ = env.reset()
+    finally:
+        env.close()
+    final, steady = np.array(final), np.array(steady)
+    return {'env': name, 'episodes': episodes, 'rmse_final': float(np.sqrt(np.mean(final ** 2))),
+            'max_final': float(final.max()), 'rmse_steady': float(np.sqrt(np.mean(steady ** 2))),
+            'success_rate': successes / episodes, 'mean_steps': float(np.mean(steps))}
+
+
+def main(argv=None):
+    import argparse
+    from .layout import PAPER_ENVS
+    ap = argparse.ArgumentParser(description='Static-optimisation baseline: final-distance RMSE.')
+    ap.add_argument('--envs', nargs='+', default=list(PAPER_ENVS))
+    ap.add_argument('--episodes', type=int, default=500)
+    ap.add_argument('--seed', type=int, default=0)
+    args = ap.parse_args(argv)
+    print(f'{"env":<18} {"episodes":>8} {"RMSE final mm":>13} {"max mm":>7} '
+          f'{"RMSE steady mm":>14} {"success":>7} {"steps":>5}')
+    for name in args.envs:
+        r = evaluate(name, args.episodes, args.seed)
+        print(f'{name:<18} {r["episodes"]:>8} {r["rmse_final"] * 1e3:>13.4f} '
+              f'{r["max_final"] * 1e3:>7.3f} {r["rmse_steady"] * 1e3:>14.2e} '
+              f'{r["success_rate"]:>7.1%} {r["mean_steps"]:>5.2f}')
+
+
+if __name__ == '__main__':
+    main()
