@@ -13,5 +13,8 @@ export AMENT_PREFIX_PATH="$_mn_root/.venv${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PAT
 source "$_mn_root/install/local_setup.bash"
 # Stay on this machine unless the user opts in to a multi-machine setup (docs/ARCHITECTURE.md).
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+# No ros2cli wheel exists: put the package's executables (what `ros2 run muscle_naf X` runs)
+# on PATH, so `muscle_sim_node`, `naf_agent_node`, `muscle_naf_bringup` work as commands.
+export PATH="$_mn_root/install/muscle_naf/lib/muscle_naf:$PATH"
 export MUSCLE_NAF_ROOT="$_mn_root"
 unset _mn_root

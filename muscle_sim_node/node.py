@@ -273,7 +273,8 @@ def main(args=None):
         raise SystemExit(2)
     finally:
         if node is not None:
-            node.publish_diagnostics()
+            if rclpy.ok():  # after Ctrl-C the context is already shut down
+                node.publish_diagnostics()
             node.destroy_node()
         rclpy.try_shutdown()
 

@@ -21,7 +21,7 @@ from rclpy.node import Node
 from muscle_naf.ros_common import (FRAME_ID, LATCHED_QOS, STREAM_QOS, declare, from_point,
                                    sigterm_as_keyboard_interrupt)
 from muscle_naf_msgs.msg import EpisodeSummary, MuscleExcitation, MuscleLayout, StepFeedback
-from naf_agent_node.agent import NAFAgent
+from naf_agent_node.agent import CheckpointError, NAFAgent
 from naf_agent_node.config import ConfigError, load_agent_config
 from naf_agent_node.evaluation import summarize_final_distances
 
@@ -69,9 +69,6 @@ class NafAgentNode(Node):
         self.eval_episodes = declare(self, 'eval_episodes', 500,
                                      'Evaluation episodes (evaluate mode, or after training).',
                                      low=0, high=10**7)
-        self.checkpoint_every = declare(self, 'checkpoint_interval_steps', 10000,
-                                        'Train mode: steps between periodic checkpoints.',
-                                        low=1, high=10**10)
         self.seed = declare(self, 'seed', 0, 'Seed of the network initialisation and noise.',
                             low=0, high=2**31 - 1)
         self.sim_timeout = declare(self, 'simulator_timeout', 5.0,
@@ -105,6 +102,7 @@ class NafAgentNode(Node):
         self.recent = collections.deque(maxlen=100)  # (final distance, success) of recent episodes
         self.progress_mark = (time.monotonic(), 0)
         self.train_clock = None  # (wall time, agent steps) when this process started stepping
+        self.steps_acted = 0     # control steps this process answered (all modes)
 
         self.evaluating = self.mode == 'evaluate'
         self.eval_distances: list[float] = []
@@ -165,6 +163,7 @@ class NafAgentNode(Node):
                 return
         if self.train_clock is None:
             self.train_clock = (time.monotonic(), self.agent.total_steps)
+        self.steps_acted += 1
         s.step, s.obs = fb.step, obs
         s.action = self.agent.act(obs, explore=learning, stream=s.index)
         out = MuscleExcitation(episode=fb.episode, step=fb.step, excitation=s.action.tolist())
@@ -191,6 +190,7 @@ class NafAgentNode(Node):
         s.summary_publisher.publish(summary)
         self.episode_csv.writerow([mode, s.namespace, fb.episode, fb.step, f'{s.total_reward:.4f}',
                                    f'{fb.distance:.6f}', int(fb.terminal), self.agent.total_steps])
+        self.episode_log.flush()  # once per episode: a killed run keeps its log
         self.recent.append((float(fb.distance), bool(fb.terminal)))
         if self.evaluating:
             self.eval_distances.append(float(fb.distance))
@@ -234,7 +234,7 @@ class NafAgentNode(Node):
         self.finished = True
 
     def maybe_checkpoint(self):
-        if self.agent.total_steps - self.last_checkpoint_step >= self.checkpoint_every:
+        if self.agent.total_steps - self.last_checkpoint_step >= self.config.checkpoint_interval:
             self.save_checkpoint('latest')
 
     def save_checkpoint(self, name: str) -> pathlib.Path:
@@ -247,11 +247,11 @@ class NafAgentNode(Node):
         if self.agent is None:
             self.get_logger().info('waiting for a simulator (muscle_layout)')
             return
-        now, steps = time.monotonic(), self.agent.total_steps
+        now, steps = time.monotonic(), self.steps_acted
         rate = (steps - self.progress_mark[1]) / max(now - self.progress_mark[0], 1e-9)
         self.progress_mark = (now, steps)
         phase = 'evaluate' if self.evaluating else self.mode
-        line = f'{phase}: {steps} steps, {rate:.0f} steps/s'
+        line = f'{phase}: {self.agent.total_steps} training steps, {rate:.0f} steps/s'
         if self.evaluating:
             line += f', {len(self.eval_distances)}/{self.eval_episodes} episodes'
         if self.recent:
@@ -292,7 +292,7 @@ def main(args=None):
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ConfigError, ValueError) as err:
+    except (ConfigError, CheckpointError, ValueError) as err:
         print(f'naf_agent_node: {err}', flush=True)
         code = 2
     finally:

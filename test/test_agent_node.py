@@ -1,0 +1,85 @@
+"""Issue 5: sim node(s) + agent node over real DDS, started by the bringup command."""
+import json
+import pathlib
+import signal
+import subprocess
+
+import numpy as np
+import pytest
+
+from ros_helpers import ros_env, stop, wait_for
+
+
+def bringup(*args, timeout=600):
+    from ament_index_python.packages import get_package_prefix
+    exe = pathlib.Path(get_package_prefix('muscle_naf'), 'lib', 'muscle_naf', 'muscle_naf_bringup')
+    return subprocess.run([str(exe), *args, '--quiet'], env=ros_env(), capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def read_csv_rows(path):
+    return [line.split(',') for line in pathlib.Path(path).read_text().splitlines() if line]
+
+
+def random_policy_final_distances(env_id, episodes, seed):
+    import gymnasium as gym
+    import muscle_sim_node.envs  # noqa: F401  (registers the environments)
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    out = []
+    for i in range(episodes):
+        env.reset(seed=seed + i)
+        done, info = False, {}
+        while not done:
+            _, _, terminal, truncated, info = env.step(env.action_space.sample())
+            done = terminal or truncated
+        out.append(info['distance'])
+    return np.array(out)
+
+
+@pytest.fixture(scope='module')
+def two_sim_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp('two_sims')
+    res = bringup('train', '--env', 'point2d_6', '--num-sims', '2', '--steps', '1500',
+                  '--eval-episodes', '0', '--no-record', '--run-dir', str(run), '--seed', '3')
+    assert res.returncode == 0, res.stdout + res.stderr
+    return run
+
+
+def test_two_simulators_in_two_namespaces_feed_one_agent(two_sim_run):
+    stats = json.loads((two_sim_run / 'training.json').read_text())
+    assert stats['simulators'] == 2 and stats['total_steps'] >= 1500
+    rows = read_csv_rows(two_sim_run / 'episodes_train.csv')
+    namespaces = {r[1] for r in rows}
+    assert namespaces == {'env_0', 'env_1'}, namespaces
+    # Both simulators contributed a real share of the steps.
+    steps = {ns: sum(int(r[3]) for r in rows if r[1] == ns) for ns in namespaces}
+    assert min(steps.values()) > 0.25 * sum(steps.values()), steps
+    assert (two_sim_run / 'checkpoint_final.pt').is_file()
+
+
+def test_evaluate_mode_loads_checkpoint_and_reports(two_sim_run, tmp_path):
+    res = bringup('evaluate', '--env', 'point2d_6', '--checkpoint',
+                  str(two_sim_run / 'checkpoint_final.pt'), '--eval-episodes', '4',
+                  '--no-record', '--run-dir', str(tmp_path))
+    assert res.returncode == 0, res.stdout + res.stderr
+    stats = json.loads((tmp_path / 'evaluation.json').read_text())
+    assert stats['n'] == 4 and 0.0 <= stats['success_rate'] <= 1.0 and stats['rmse'] > 0
+    assert 'RMSE' in res.stdout
+
+
+def test_bringup_ctrl_c_saves_a_checkpoint(tmp_path):
+    from ament_index_python.packages import get_package_prefix
+    from naf_agent_node.agent import NAFAgent
+    exe = pathlib.Path(get_package_prefix('muscle_naf'), 'lib', 'muscle_naf', 'muscle_naf_bringup')
+    proc = subprocess.Popen([str(exe), 'train', '--env', 'point2d_6', '--steps', '1000000',
+                             '--no-record', '--run-dir', str(tmp_path)], env=ros_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: (tmp_path / 'episodes_train.csv').is_file()
+                 and (tmp_path / 'episodes_train.csv').stat().st_size > 0, 90, what='an episode')
+    finally:
+        out = stop(proc, signal.SIGINT, timeout=40)
+    assert proc.returncode == 130, out
+    agent = NAFAgent.load(tmp_path / 'checkpoint_latest.pt')
+    assert agent.total_steps > 0 and agent.episodes >= 1
