@@ -47,13 +47,13 @@ import json
 import math
 import os
 import re
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from .muscles import MODELS, PARAM_DEFAULTS, MuscleParams, LINEAR, THELEN
+from .muscles import LINEAR, MODELS, PARAM_DEFAULTS, MuscleParams
 
 LAYOUT_DIR_ENV = 'MUSCLE_NAF_LAYOUT_PATH'
 PAPER_ENVS = ('point2d_6', 'point2d_14', 'point2d_24', 'point3d_8')

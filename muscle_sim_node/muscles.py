@@ -266,9 +266,8 @@ class ConstantExcitationKernel:
         if self.fast:
             s = lengths * self._inv
             s -= self._off                         # s = (l - l_0) / (l_max - l_0)
-            k = self._ck * ((s > 0.0) & (s < 1.0))
-            np.maximum(s, 0.0, out=s)
-            np.minimum(s, 1.0, out=s)
-            s *= self._ct
-            return s, k
+            r = np.minimum(np.maximum(s, 0.0), 1.0)
+            k = self._ck * (r == s)                # dT/dl: zero where r is clamped
+            r *= self._ct
+            return r, k
         return self.muscles.tension_and_stiffness(lengths, self.a)

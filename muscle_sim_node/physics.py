@@ -37,7 +37,7 @@ from .muscles import ConstantExcitationKernel, MuscleSet, validate_excitation
 #: Upper limit of the substep (s): ArtiSynth's maximum step in the authors' model.
 MAX_SUBSTEP = 0.01
 #: The substep h is chosen so that omega_bound * h <= SUBSTEP_KAPPA (docs/SIMULATION.md).
-SUBSTEP_KAPPA = 2.0
+SUBSTEP_KAPPA = 4.0
 
 
 # --- statics shared by the physics, the motion domain and static optimisation --------------------
@@ -258,7 +258,7 @@ class MuscleWorld:
         h2 = h * h
         base = m + h * c
         ratio = m / h
-        einsum, sqrt, maximum, array = np.einsum, np.sqrt, np.maximum, np.array
+        einsum, sqrt, hypot, maximum, array = np.einsum, np.sqrt, np.hypot, np.maximum, np.array
         for _ in range(n):
             pos = get_pos(body, physicsClientId=cid)[0]
             vel = get_vel(body, physicsClientId=cid)[0]
@@ -270,7 +270,7 @@ class MuscleWorld:
                 v0, v1, v2 = vel
                 d = anchors - array(pos)
                 v = array(vel)
-            lengths = sqrt(einsum('ij,ij->i', d, d))
+            lengths = hypot(d[:, 0], d[:, 1]) if planar else sqrt(einsum('ij,ij->i', d, d))
             q = 1.0 / lengths
             t, k = kernel(lengths)
             dvq = (d @ v) * q                        # u . v = -dl/dt

@@ -1,6 +1,5 @@
 """Motion domain: its size against the original's figures, exact membership against static
 optimisation, uniform sampling, projection of unreachable points, the success region's share."""
-import math
 
 import numpy as np
 import pytest

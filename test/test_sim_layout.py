@@ -1,5 +1,4 @@
 """Layout YAML files: the paper's environments, user layouts without code, and rejected files."""
-import math
 import pathlib
 import shutil
 
