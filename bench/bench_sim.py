@@ -5,8 +5,8 @@
 
 For each environment: a MuscleEnv (gymnasium API) runs `--steps` control steps with random
 excitations (pre-drawn, so the RNG is not timed), resetting at episode ends; the best of
-`--repeats` timed runs is reported with the physics substeps per control step and the implied
-substeps/s. `--profile N` adds a cProfile top-N (by own time) for each environment.
+`--repeats` timed runs is reported (wall clock, and per CPU second of this process) with the
+physics substeps per control step and the implied substeps/s. `--profile N` adds a cProfile top-N (by own time) for each environment.
 No ROS is imported. Run it on an otherwise idle machine: the figures scale with the CPU share.
 """
 import argparse
@@ -56,16 +56,17 @@ def main():
         actions = rng.uniform(0, 1, (args.steps, env.action_space.shape[0])).astype(np.float32)
         env.reset(seed=args.seed)
         run(env, actions[:200])                       # warm-up
-        best = float('inf')
+        best = best_cpu = float('inf')
         for _ in range(args.repeats):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             run(env, actions)
             best = min(best, time.perf_counter() - t)
+            best_cpu = min(best_cpu, time.process_time() - c)
         world = env.task.world
         rate = args.steps / best
         rows.append((name, env.action_space.shape[0], world.substep * 1e3,
-                     world.substeps_per_control, rate, rate * world.substeps_per_control,
-                     startup, TARGETS.get(name)))
+                     world.substeps_per_control, rate, args.steps / best_cpu,
+                     rate * world.substeps_per_control, startup, TARGETS.get(name)))
         if args.profile:
             prof = cProfile.Profile()
             prof.runcall(run, env, actions)
@@ -77,11 +78,13 @@ def main():
     print(f'steps per run {args.steps}, best of {args.repeats}, random excitations, '
           f'cpu count {os.cpu_count()}, load {os.getloadavg()[0]:.2f}')
     print(f'{"env":<12} {"N":>3} {"substep ms":>10} {"substeps":>8} {"steps/s":>9} '
-          f'{"substeps/s":>10} {"startup s":>9} {"target":>7}  verdict')
-    for name, n, h, k, rate, sub, startup, target in rows:
-        verdict = '' if target is None else ('ok' if rate >= target else 'MISS')
-        print(f'{name:<12} {n:>3} {h:>10.3f} {k:>8d} {rate:>9.0f} {sub:>10.0f} {startup:>9.2f} '
-              f'{target or "-":>7}  {verdict}')
+          f'{"steps/cpu-s":>11} {"substeps/s":>10} {"startup s":>9} {"target":>7}  verdict')
+    for name, n, h, k, rate, cpu_rate, sub, startup, target in rows:
+        verdict = '' if target is None else ('ok' if rate >= target else 'MISS (wall)')
+        print(f'{name:<12} {n:>3} {h:>10.3f} {k:>8d} {rate:>9.0f} {cpu_rate:>11.0f} {sub:>10.0f} '
+              f'{startup:>9.2f} {target or "-":>7}  {verdict}')
+    print('steps/s: wall clock; steps/cpu-s: per CPU second of this process (what an idle core '
+          'would give, roughly, when the machine is shared)')
     for name, text in profiles.items():
         print(f'\n--- cProfile {name} (top {args.profile} by own time) ---')
         print(text.split('\n', 4)[-1] if 'Ordered by' in text else text)

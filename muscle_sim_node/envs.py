@@ -7,7 +7,8 @@ path: make_env('example_ellipse_10') or MuscleEnv(layout='/path/to/layout.yaml')
 Observation: the target position (x, y, z) in m, float32 (y = 0 in 2D); the observation space
 is the anchors' bounding box (the domain lies inside the anchors' convex hull); in 2D its y
 range is [-h, h] (h: half the box's largest side) although y is always 0, so that scaling
-observations by the space never divides by zero.
+observations by the space never divides by zero. A target given through reset(options=...)
+outside that box (the task accepts any finite target) is clipped in the observation only.
 Action: the excitations, Box [0, 1]^N float32 (values outside are clipped by the task).
 Reward, termination: task.reward; truncation at layout.max_episode_steps (not terminal).
 info: point_mass (3,), distance (m), success (bool), episode (counted from 0 at the last seeded
