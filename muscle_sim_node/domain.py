@@ -128,7 +128,7 @@ class MotionDomain:
             dirs = _fibonacci_sphere(rays or 3000)
         return dirs, self._radii(dirs)
 
-    def _radii(self, dirs, iterations: int = 42) -> np.ndarray:
+    def _radii(self, dirs, iterations: int = 34) -> np.ndarray:
         """Distance from the rest position to the boundary along unit directions (bisection)."""
         hi = np.full(len(dirs), 1.01 * np.linalg.norm(self.anchors - self.rest, axis=1).max())
         lo = np.zeros(len(dirs))
