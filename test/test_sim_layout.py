@@ -176,3 +176,28 @@ def test_explicit_anchor_list_and_dict_layout():
     assert lay.muscle_models == ('thelen2003',) * 6
     assert lay.muscles.optimal_length.tolist() == [0.09] * 6
     assert lay.muscle_names == tuple(f'm{i}' for i in range(6))
+
+
+def test_installed_share_directory_is_searched(tmp_path, monkeypatch):
+    """Installed: share/muscle_naf/config/layouts found through the ament index."""
+    pytest.importorskip('ament_index_python')
+    prefix = tmp_path / 'install'
+    (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages').mkdir(parents=True)
+    (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'muscle_naf').write_text('')
+    share = prefix / 'share' / 'muscle_naf' / 'config' / 'layouts'
+    share.mkdir(parents=True)
+    data = yaml.safe_load((LAYOUTS / 'point2d_6.yaml').read_text())
+    data['name'] = 'installed_only'
+    (share / 'installed_only.yaml').write_text(yaml.safe_dump(data))
+    monkeypatch.setenv('AMENT_PREFIX_PATH', str(prefix))
+    assert share in layout_dirs()
+    lay = load_layout('installed_only')
+    assert lay.source == str(share / 'installed_only.yaml')
+    assert load_layout('point2d_14').num_muscles == 14     # source tree still searched after it
+
+
+def test_layout_path_environment_variable(tmp_path, monkeypatch):
+    shutil.copy(LAYOUTS / 'example_ellipse_10.yaml', tmp_path / 'from_env_var.yaml')
+    monkeypatch.setenv('MUSCLE_NAF_LAYOUT_PATH', str(tmp_path))
+    assert load_layout('from_env_var').num_muscles == 10
+    assert 'from_env_var' in available_layouts()
