@@ -163,6 +163,9 @@ class MuscleWorld:
         self.rest = rest_position(layout, self.muscles)
         if substep is None:
             substep = choose_substep(layout, self.muscles)
+        else:   # the largest value <= substep that divides the control period
+            substep = layout.control_period / max(1, math.ceil(layout.control_period / substep
+                                                               - 1e-9))
         self.substep = float(substep)
         self.substeps_per_control = max(1, round(layout.control_period / self.substep))
         self.time = 0.0
