@@ -4,6 +4,7 @@ Everything here is importable without rclpy except the QoS helpers, which import
 """
 from __future__ import annotations
 
+import functools
 import pathlib
 import sys
 
@@ -49,6 +50,7 @@ def msg_files() -> dict[str, pathlib.Path]:
     return {}
 
 
+@functools.lru_cache(maxsize=1)
 def build_typestore():
     """A rosbags Jazzy typestore with the custom muscle_naf_msgs types registered."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -129,6 +131,9 @@ def find_bags(args) -> tuple[list[pathlib.Path], list[str]]:
         if is_bag_dir(path):
             bags.append(path)
             continue
+        if path.is_file() and path.suffix in ('.mcap', '.db3') and is_bag_dir(path.parent):
+            bags.append(path.parent)  # the storage file of a bag: take its bag directory
+            continue
         if not path.is_dir():
             raise BagError(f'{arg}: not a rosbag2 bag (expected a bag directory with '
                            'metadata.yaml)')
@@ -144,10 +149,11 @@ def find_bags(args) -> tuple[list[pathlib.Path], list[str]]:
     return bags, warnings
 
 
-def read_bag(path, topics=None):
+def read_bag(path, topics=None, msgtypes=None, decode=True):
     """Read a whole bag: (messages, connections_by_topic, custom_data).
 
-    messages: list of (topic, msgtype, timestamp_ns, rawdata, decoded) in bag order.
+    messages: list of (topic, msgtype, timestamp_ns, rawdata, decoded) in bag order,
+    restricted to the given topics / message types; decoded is None unless decode.
     Every rosbags / storage / YAML failure becomes a BagError with a one-line reason.
     """
     from rosbags.highlevel import AnyReader
@@ -156,11 +162,14 @@ def read_bag(path, topics=None):
         raise BagError(f'{path}: not a rosbag2 bag (no metadata.yaml)')
     try:
         with AnyReader([path], default_typestore=build_typestore()) as reader:
-            conns = [c for c in reader.connections if topics is None or c.topic in topics]
+            conns = [c for c in reader.connections
+                     if (topics is None or c.topic in topics) and
+                     (msgtypes is None or c.msgtype in msgtypes)]
             out = []
-            for conn, stamp, raw in reader.messages(connections=conns):
-                out.append((conn.topic, conn.msgtype, stamp, bytes(raw),
-                            reader.deserialize(raw, conn.msgtype)))
+            if conns:
+                for conn, stamp, raw in reader.messages(connections=conns):
+                    out.append((conn.topic, conn.msgtype, stamp, bytes(raw),
+                                reader.deserialize(raw, conn.msgtype) if decode else None))
             custom = read_custom_data(path)
             by_topic = {c.topic: c for c in reader.connections}
             return out, by_topic, custom

@@ -73,8 +73,9 @@ def main(argv=None) -> int:
         bags, _ = find_bags([args.bag])
         if len(bags) != 1:
             raise BagError(f'{args.bag}: holds {len(bags)} bags; give one bag directory')
-        messages, conns, custom = read_bag(bags[0])
-        messages = [m for m in messages if topic_selected(m[0], args.topics)]
+        _, conns, custom = read_bag(bags[0], topics=(), decode=False)  # connections only
+        selected = [t for t in conns if topic_selected(t, args.topics)]
+        messages, conns, custom = read_bag(bags[0], topics=selected, decode=False)
         if not messages:
             raise BagError(f'{args.bag}: no messages on the selected topics '
                            f'(bag topics: {", ".join(sorted(conns)) or "none"})')

@@ -5,7 +5,7 @@
 A directory that is not itself a bag is searched recursively for bags (a run folder).
 Table: episode, steps, success, final distance, total reward (from EpisodeSummary; from the
 StepFeedback stream when the summary is missing, marked '*' when the episode never ended).
-Plots in DIR (default ./bag_report): distance.png (distance vs time in episode),
+Plots in DIR (default ./bag_report): distance.png (distance vs simulated time),
 excitation_epNNNNNN.png (muscles x time heat map, one per episode, the last --max-plots),
 trajectory.png (P in the x-z plane with the muscle anchors and the targets), and
 episodes.csv. Exit codes: 0 ok, 2 unusable input (one-line error on stderr).
@@ -20,6 +20,8 @@ import sys
 from muscle_naf.bag_common import BagError, fail, find_bags, one_line, read_bag
 
 PROG = 'bag_report'
+REPORT_TYPES = {f'muscle_naf_msgs/msg/{n}' for n in
+                ('StepFeedback', 'MuscleExcitation', 'EpisodeSummary', 'MuscleLayout')}
 
 
 class Episode:
@@ -49,7 +51,7 @@ class Episode:
 def collect(bags):
     episodes, layouts = {}, {}
     for bag in bags:
-        messages, _conns, _custom = read_bag(bag)
+        messages, _conns, _custom = read_bag(bag, msgtypes=REPORT_TYPES)
         for topic, msgtype, _stamp, _raw, msg in messages:
             ns = topic.rsplit('/', 1)[0] or '/'
             name = msgtype.rsplit('/', 1)[-1]
@@ -104,14 +106,19 @@ def write_plots(episodes, layouts, out_dir: pathlib.Path, max_plots: int):
     shown = episodes[-max_plots:] if max_plots > 0 else []
 
     fig, ax = plt.subplots(figsize=(7, 4))
+    simulated = all(ep.ns in layouts and layouts[ep.ns].control_period > 0 for ep in shown)
     for ep in shown:
         steps = sorted(ep.feedback)
         if not steps:
             continue
-        t0 = _stamp(ep.feedback[steps[0]])
-        ax.plot([_stamp(ep.feedback[k]) - t0 for k in steps],
-                [ep.feedback[k].distance for k in steps], label=f'ep {ep.episode}')
-    ax.set_xlabel('time in episode (s)')
+        if simulated:  # simulated time: step x control period
+            times = [k * layouts[ep.ns].control_period for k in steps]
+        else:  # no layout: the feedback header stamps
+            t0 = _stamp(ep.feedback[steps[0]])
+            times = [_stamp(ep.feedback[k]) - t0 for k in steps]
+        ax.plot(times, [ep.feedback[k].distance for k in steps], label=f'ep {ep.episode}')
+    ax.set_xlabel('simulated time in episode (s)' if simulated else
+                  'time in episode (s, header stamps)')
     ax.set_ylabel('distance |P - target| (m)')
     ax.set_title('Distance to target')
     if len(shown) <= 12 and shown:

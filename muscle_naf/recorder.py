@@ -11,9 +11,10 @@ import bisect
 import datetime
 import pathlib
 import signal
+import struct
 import sys
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 
 import rclpy
 from rclpy.exceptions import ParameterException
@@ -35,6 +36,30 @@ EPISODE_TAGGED = {
     'muscle_naf_msgs/msg/EpisodeSummary',
 }
 PENDING_LIMIT = 10000  # untagged messages kept while no episode has been seen yet
+HOLD_S = 0.05  # untagged messages wait this long for the step_feedback they go with
+
+
+def header_stamp(type_name: str, data: bytes):
+    """(sec, nanosec) of the std_msgs/Header a message starts with, read from its CDR bytes
+    (MarkerArray: the first marker's header); None if it has none."""
+    if type_name in HEADER_FIRST:
+        offset = 4
+    elif type_name == 'visualization_msgs/msg/MarkerArray':
+        offset = 8  # uint32 sequence length, then the first Marker (starts with a Header)
+        if len(data) < 8 or struct.unpack_from('<I' if data[1] else '>I', data, 4)[0] == 0:
+            return None
+    else:
+        return None
+    if len(data) < offset + 8:
+        return None
+    return struct.unpack_from('<iI' if data[1] else '>iI', data, offset)
+
+
+HEADER_FIRST = {
+    'geometry_msgs/msg/PoseStamped', 'muscle_naf_msgs/msg/MuscleLayout',
+    'muscle_naf_msgs/msg/StepFeedback', 'muscle_naf_msgs/msg/MuscleExcitation',
+    'muscle_naf_msgs/msg/EpisodeSummary',
+}
 
 
 def _import_type(type_name: str):
@@ -113,7 +138,7 @@ class EpisodeRecorder(Node):
             'Seconds a superseded bag (a later episode has started) stays open for late '
             'messages when its EpisodeSummary has not arrived')
         self.summary_close_delay = declare(
-            'summary_close_delay', 0.1,
+            'summary_close_delay', 0.2,
             'Seconds a superseded bag stays open once its EpisodeSummary has arrived')
         if self.storage not in ('mcap', 'sqlite3'):
             raise ValueError(f"storage must be 'mcap' or 'sqlite3', not {self.storage!r}")
@@ -137,7 +162,8 @@ class EpisodeRecorder(Node):
         self.current_episode = None  # from step_feedback
         self.episode_starts = []     # (receive stamp, episode) of each episode's first feedback
         self.last_episode = None     # from any episode-tagged message
-        self.summarized: set[int] = set()
+        self.feedback_stamps = {}    # StepFeedback header stamp -> episode (recent ones)
+        self.held = deque()          # untagged messages waiting for attribution
         self.callbacks = 0
         self.last_callback = {}  # resolved topic -> monotonic time of its last callback
         self.stop_stamp = None  # set by the signal handler (time.time_ns())
@@ -206,6 +232,7 @@ class EpisodeRecorder(Node):
                     self.get_logger().warn(f'{topic}: best-effort publisher, resubscribing')
                     self.destroy_subscription(sub)
                     self._subscribe(topic, self.types[topic], reliable=False)
+        self._flush_held()
         self._close_finished(now)
 
     # ------------------------------------------------------------------ routing
@@ -263,36 +290,69 @@ class EpisodeRecorder(Node):
 
     def _on_message(self, topic, data, info):
         stamp = info.get('received_timestamp') or time.time_ns()
+        now = time.monotonic()
         self.callbacks += 1
-        self.last_callback[topic] = time.monotonic()
+        self.last_callback[topic] = now
         self.received[topic] += 1
         if self.stop_stamp is not None and stamp > self.stop_stamp:
             self.after_stop.add(topic)
         type_name = self.types[topic]
         if topic.rsplit('/', 1)[-1] in LATCHED_TOPICS or \
                 self.subs[topic].qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL:
+            # Latched (the layout): written at once, so that every bag opened from now on
+            # starts with a copy of it.
             self.latched[topic] = [stamp, data, False]
-        episode = None
-        if type_name in EPISODE_TAGGED:
-            msg = deserialize_message(data, _import_type(type_name))
-            episode = int(msg.episode)
-            self.last_episode = episode
-            if type_name.endswith('/StepFeedback'):
-                if episode != self.current_episode:
-                    # Untagged topics are attributed by receive time to the episode whose
-                    # first step_feedback was received before them (executor order can
-                    # differ from arrival order when several readers are ready at once).
-                    self.episode_starts.append((stamp, episode))
-                    self.episode_starts.sort()
-                    del self.episode_starts[:-64]
-                self.current_episode = episode
-        else:
-            i = bisect.bisect_right(self.episode_starts, (stamp, 2**32))
-            if i:
-                episode = self.episode_starts[i - 1][1]
-            else:  # before the first episode start (or no step_feedback recorded at all)
-                episode = self.last_episode if not self.episode_starts else \
-                    self.episode_starts[0][1]
+            self._route(topic, stamp, data, self._episode_of_untagged(topic, stamp, data))
+            return
+        if type_name not in EPISODE_TAGGED:
+            # Attributed later (_flush_held): the executor may run this callback before the
+            # one of a step_feedback that arrived earlier.
+            self.held.append((now, stamp, topic, data))
+            return
+        msg = deserialize_message(data, _import_type(type_name))
+        episode = int(msg.episode)
+        self.last_episode = episode
+        if type_name.endswith('/StepFeedback'):
+            self.feedback_stamps[(msg.header.stamp.sec, msg.header.stamp.nanosec)] = episode
+            if len(self.feedback_stamps) > 4096:
+                del self.feedback_stamps[next(iter(self.feedback_stamps))]
+            if episode != self.current_episode:
+                self.episode_starts.append((stamp, episode))
+                self.episode_starts.sort()
+                del self.episode_starts[:-64]
+            self.current_episode = episode
+        self._route(topic, stamp, data, episode)
+        if type_name.endswith('/EpisodeSummary'):
+            bag = self.bags.get(self._key(episode))
+            if bag is not None and (self.split == 'episode' or (
+                    self.split == 'episodes' and episode % self.per_bag == self.per_bag - 1)):
+                bag.summarized = True
+
+    def _flush_held(self, force=False):
+        """Attribute and write the untagged messages held for at least HOLD_S."""
+        limit = time.monotonic() - HOLD_S
+        while self.held and (force or self.held[0][0] <= limit):
+            _, stamp, topic, data = self.held.popleft()
+            self._route(topic, stamp, data, self._episode_of_untagged(topic, stamp, data))
+
+    def _episode_of_untagged(self, topic, stamp, data):
+        """Episode of a message without an episode field.
+
+        1. Its header stamp equals a StepFeedback's (the simulator stamps the poses and
+           markers of a step like the step's feedback): that feedback's episode.
+        2. Else the episode whose first StepFeedback was received last before it.
+        """
+        header = header_stamp(self.types[topic], data)
+        if header is not None and header in self.feedback_stamps:
+            return self.feedback_stamps[header]
+        i = bisect.bisect_right(self.episode_starts, (stamp, 2**32))
+        if i:
+            return self.episode_starts[i - 1][1]
+        if self.episode_starts:  # before the first episode start seen: the first episode
+            return self.episode_starts[0][1]
+        return self.last_episode  # None: no episode number seen yet
+
+    def _route(self, topic, stamp, data, episode):
         if episode is None and self.split != 'run':
             # Nothing says which episode yet: keep for the first episode's bag; past
             # PENDING_LIMIT (no episode stream at all) write a '<run>_noepisode' bag.
@@ -308,11 +368,6 @@ class EpisodeRecorder(Node):
         self._write(bag, topic, stamp, data)
         if episode is not None:
             bag.episodes.add(episode)
-        if type_name.endswith('/EpisodeSummary'):
-            self.summarized.add(episode)
-            if self.split == 'episode' or (
-                    self.split == 'episodes' and episode % self.per_bag == self.per_bag - 1):
-                bag.summarized = True
 
     def _close_finished(self, now):
         for key, bag in list(self.bags.items()):
@@ -333,6 +388,7 @@ class EpisodeRecorder(Node):
         self.get_logger().info(f'closed bag {bag.path} ({bag.count} messages)')
 
     def close_all(self):
+        self._flush_held(force=True)
         if self.pending:  # messages but never an episode number
             bag = self.bags.get(-1) or self._open_bag(-1, self.pending[0][1])
             for item in self.pending:

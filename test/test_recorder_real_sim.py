@@ -6,6 +6,7 @@ message, each in the bag of its episode; the sim starts the next episode right a
 last step, so this also checks the attribution of poses/markers at episode boundaries.
 """
 import collections
+import os
 import pathlib
 import subprocess
 import sys
@@ -19,6 +20,9 @@ from ros_helpers import ROOT, ros_env, start_python, stop, wait_for
 from test_recorder_common import bag_dirs, read_anyreader, read_mcap, recorder_args
 
 EPISODES, STEPS = 3, 5
+# The sim's executor (parameter being added to muscle_sim_node; ignored where undeclared):
+# MUSCLE_NAF_SIM_EXECUTOR=events tries rclpy's EventsExecutor.
+SIM_EXECUTOR = os.environ.get('MUSCLE_NAF_SIM_EXECUTOR', 'single_threaded')
 
 
 def executable(name):
@@ -73,7 +77,8 @@ def test_recording_the_real_simulator(tmp_path):
         sim = subprocess.Popen(
             [executable('muscle_sim_node'), '--ros-args', '--params-file',
              str(ROOT / 'config' / 'point2d_6.yaml'), '-p', f'max_episode_steps:={STEPS}',
-             '-p', 'visualization_period:=0.0', '-p', 'seed:=3', '-p', 'feedback_timeout:=1.0'],
+             '-p', 'visualization_period:=0.0', '-p', 'seed:=3', '-p', 'feedback_timeout:=1.0',
+             '-p', f'executor:={SIM_EXECUTOR}'],
             env=ros_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         layout = client.wait_ready(timeout=60)
         m = len(layout.muscle_names)
@@ -109,10 +114,13 @@ def test_recording_the_real_simulator(tmp_path):
         client.spin_for(0.5)
         rec_out = stop(rec)
         assert rec.returncode == 0, rec_out
+    except AssertionError as exc:
+        sim_out = stop(sim) if sim is not None else ''
+        raise AssertionError(f'{exc}\n--- muscle_sim_node output:\n{sim_out[-3000:]}') from None
     finally:
         if rec.poll() is None:
             stop(rec)
-        if sim is not None:
+        if sim is not None and sim.poll() is None:
             stop(sim)
         client.destroy()
 
