@@ -55,8 +55,10 @@ class MuscleEnv(gym.Env):
         return self.task.domain
 
     def _obs(self, result):
-        return np.clip(result.target, self.observation_space.low,
-                       self.observation_space.high).astype(np.float32)
+        if result.step == 0:     # the target is constant within an episode
+            self._episode_obs = np.clip(result.target, self.observation_space.low,
+                                        self.observation_space.high).astype(np.float32)
+        return self._episode_obs.copy()
 
     def _info(self, result):
         return {'point_mass': result.point_mass, 'distance': result.distance,

@@ -217,10 +217,13 @@ class MuscleWorld:
     def excitation(self) -> np.ndarray:
         return self._excitation.copy()
 
-    def set_excitation(self, excitation):
-        """Hold these excitations (validated, clipped to [0,1]) until changed."""
-        self._excitation = validate_excitation(excitation, self.n)
-        self._kernel = ConstantExcitationKernel(self.muscles, self._excitation)
+    def set_excitation(self, excitation, validated: bool = False):
+        """Hold these excitations (validated and clipped to [0,1] unless `validated` says the
+        caller already did) until changed."""
+        a = np.array(excitation, dtype=np.float64) if validated else \
+            validate_excitation(excitation, self.n)
+        self._excitation = a
+        self._kernel = ConstantExcitationKernel(self.muscles, a)
 
     def muscle_lengths(self) -> np.ndarray:
         return geometry(self.anchors, self.position)[0]
@@ -229,7 +232,10 @@ class MuscleWorld:
         """Tensions T_i (N) at the current state and excitation, damping included."""
         x, v = self.position, self.velocity
         lengths, u = geometry(self.anchors, x)
-        return self.muscles.tension(lengths, self._excitation, -(u @ v))
+        t = self._kernel(lengths)[0]
+        if self.muscles.has_damping:
+            t = t - self.muscles.damping * (u @ v)
+        return t
 
     def energy(self) -> float:
         """Kinetic energy of P plus the muscles' elastic energy at the held excitation (J)."""

@@ -174,7 +174,7 @@ class MuscleTask:
             raise EpisodeDoneError(f'episode {self._episode} is finished (step {self._step}); '
                                    f'call reset() to start the next one')
         a = validate_excitation(excitation, self.num_muscles)
-        self.world.set_excitation(a)
+        self.world.set_excitation(a, validated=True)
         self.world.advance()
         self._step += 1
         p = self.world.position
