@@ -39,10 +39,12 @@ PENDING_LIMIT = 10000  # untagged messages kept while no episode has been seen y
 HOLD_S = 0.05  # untagged messages wait this long for the step_feedback they go with
 
 
-def header_stamp(type_name: str, data: bytes):
+def header_stamp(type_name: str, data: bytes, header_first=frozenset()):
     """(sec, nanosec) of the std_msgs/Header a message starts with, read from its CDR bytes
-    (MarkerArray: the first marker's header); None if it has none."""
-    if type_name in HEADER_FIRST:
+    (MarkerArray: the first marker's header); None if it has none.
+
+    header_first: further types whose first field is a std_msgs/msg/Header."""
+    if type_name in HEADER_FIRST or type_name in header_first:
         offset = 4
     elif type_name == 'visualization_msgs/msg/MarkerArray':
         offset = 8  # uint32 sequence length, then the first Marker (starts with a Header)
@@ -150,6 +152,7 @@ class EpisodeRecorder(Node):
         self.out_dir.mkdir(parents=True, exist_ok=True)
 
         self.typestore = build_typestore()
+        self.header_first = set()  # recorded types starting with a std_msgs/Header
         self.subs = {}          # resolved topic -> Subscription
         self.types = {}         # resolved topic -> type name
         self.offered = {}       # resolved topic -> [rosbags Qos] last seen
@@ -202,6 +205,9 @@ class EpisodeRecorder(Node):
             self.get_logger().error(f'cannot record {topic} ({type_name}): {exc}')
             return
         self.types[topic] = type_name
+        fields = self.typestore.fielddefs[type_name][1]
+        if fields and fields[0][1][1] == 'std_msgs/msg/Header':
+            self.header_first.add(type_name)
         self.received.setdefault(topic, 0)
         self.subs[topic] = self.create_subscription(
             msg_class, topic, lambda data, info, t=topic: self._on_message(t, data, info),
@@ -217,8 +223,8 @@ class EpisodeRecorder(Node):
         now = time.monotonic()
         if now - self._last_graph > 1.0:
             self._last_graph = now
+            names = dict(self.get_topic_names_and_types()) if self.wanted else {}
             for topic in list(self.wanted):
-                names = dict(self.get_topic_names_and_types())
                 if topic in names and names[topic]:
                     self.wanted.remove(topic)
                     self._subscribe(topic, names[topic][0])
@@ -342,7 +348,7 @@ class EpisodeRecorder(Node):
            markers of a step like the step's feedback): that feedback's episode.
         2. Else the episode whose first StepFeedback was received last before it.
         """
-        header = header_stamp(self.types[topic], data)
+        header = header_stamp(self.types[topic], data, self.header_first)
         if header is not None and header in self.feedback_stamps:
             return self.feedback_stamps[header]
         i = bisect.bisect_right(self.episode_starts, (stamp, 2**32))
