@@ -239,3 +239,37 @@ def test_garbage_input_one_line_error(run, tmp_path, tool):
         err = res.stderr.strip().splitlines()
         assert len(err) == 1 and 'Traceback' not in res.stderr, (what, res.stderr)
         assert err[0].startswith(f'{tool}: error: {path}'), (what, err)
+
+
+TALKER = r'''
+import sys, time, rclpy
+from std_msgs.msg import String
+rclpy.init()
+node = rclpy.create_node('talker')
+pub = node.create_publisher(String, 'chatter', 10)
+end = time.monotonic() + 30
+while pub.get_subscription_count() < 1 and time.monotonic() < end:
+    time.sleep(0.05)
+for i in range(int(sys.argv[1])):
+    pub.publish(String(data=f'hello {i}'))
+    time.sleep(0.01)
+pub.wait_for_all_acked()
+print('SENT', flush=True)
+'''
+
+
+def test_configured_topic_of_any_type_without_episodes(tmp_path):
+    """A topic outside the stack's list: subscribed once its type shows up in the graph;
+    with no episode numbers at all the messages land in '<run>_noepisode'."""
+    claim_domain_id()
+    rec = start_python(recorder_args(tmp_path, 'misc', topics='[chatter]'))
+    talker = start_python(['-c', TALKER, '20'])
+    out = finish(talker, timeout=60)
+    assert 'SENT' in out, out
+    rec_out = stop(rec)
+    assert rec.returncode == 0, rec_out
+    bags = bag_dirs(tmp_path)
+    assert [b.name for b in bags] == ['misc_noepisode']
+    messages = read_anyreader(bags[0])
+    assert [m.data for _, _, _, m in messages] == [f'hello {i}' for i in range(20)]
+    assert {t for t, *_ in messages} == {'/chatter'}
