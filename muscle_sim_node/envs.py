@@ -54,6 +54,15 @@ class MuscleEnv(gym.Env):
     def domain(self):
         return self.task.domain
 
+    @property
+    def success_threshold(self) -> float:
+        return self.task.layout.success_threshold
+
+    def set_success_threshold(self, value: float):
+        """Change d_thres (m) from the next step on (curriculum); validated like the YAML."""
+        self.task.set_success_threshold(value)
+        self.layout = self.task.layout
+
     def _obs(self, result):
         if result.step == 0:     # the target is constant within an episode
             self._episode_obs = np.clip(result.target, self.observation_space.low,

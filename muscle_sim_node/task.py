@@ -127,6 +127,12 @@ class MuscleTask:
     def target(self) -> np.ndarray:
         return self._target.copy()
 
+    def set_success_threshold(self, value: float):
+        """Change d_thres (m) from the next step on (e.g. a curriculum that shrinks it)."""
+        self._layout = self._layout.with_overrides(success_threshold=float(value))
+        self.world.layout = self._layout
+        self.domain.layout = self._layout
+
     # --- episode flow -----------------------------------------------------------------------
     def seed(self, seed: int | None):
         """Re-seed the target sampler."""

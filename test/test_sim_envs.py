@@ -164,3 +164,21 @@ def test_make_env_equals_registered(envs):
         assert np.array_equal(a, b)
     finally:
         env.close()
+
+
+def test_success_threshold_can_change_between_steps():
+    env = make_env('point2d_6')
+    try:
+        ctl = StaticOptimizationController(env.layout, env.domain)
+        obs, _ = env.reset(seed=1)
+        env.set_success_threshold(1e-9)            # unreachable in one step
+        assert env.success_threshold == 1e-9 and env.layout.success_threshold == 1e-9
+        _, r, term, _, info = env.step(ctl(obs))
+        assert not term and info['distance'] > 1e-9
+        env.set_success_threshold(0.005)
+        _, r, term, _, _ = env.step(ctl(obs))
+        assert term and r == 5.0
+        with pytest.raises(ValueError, match='success_threshold'):
+            env.set_success_threshold(-1.0)
+    finally:
+        env.close()
