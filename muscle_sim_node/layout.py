@@ -309,6 +309,11 @@ def layout_from_dict(data: dict, source: str = '<dict>', default_name: str = 'cu
     if n < dimension + 1:
         raise LayoutError(source, 'anchors', f'{n} anchors cannot hold a point in {dimension}D '
                           f'(need at least {dimension + 1})')
+    spread = anchors - anchors.mean(axis=0)
+    if np.linalg.matrix_rank(spread, tol=1e-9 * max(1.0, float(np.abs(spread).max()))) < dimension:
+        raise LayoutError(source, 'anchors', f'the anchors do not span the '
+                          f'{"x-z plane" if dimension == 2 else "space"}: they are '
+                          f'{"collinear" if dimension == 2 else "coplanar or collinear"}')
 
     names = data.get('muscle_names')
     if names is None:
