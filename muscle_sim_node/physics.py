@@ -157,6 +157,10 @@ class MuscleWorld:
         self.n = layout.num_muscles
         self.anchors = np.array(layout.anchors)
         self._anchors2 = np.ascontiguousarray(self.anchors[:, [0, 2]])
+        self._anchor_x = np.ascontiguousarray(self.anchors[:, 0])
+        self._anchor_z = np.ascontiguousarray(self.anchors[:, 2])
+        #: Use the specialised planar loop when it applies (tests switch it off to compare).
+        self.fast_planar = True
         self.dimension = layout.dimension
         self.mass = float(layout.mass)
         self.point_damping = float(layout.point_damping)
@@ -267,6 +271,9 @@ class MuscleWorld:
         h2 = h * h
         base = m + h * c
         ratio = m / h
+        if planar and not clamp and not has_damping and self.fast_planar:
+            self._advance_planar(n)
+            return
         einsum, sqrt, hypot, maximum, array = np.einsum, np.sqrt, np.hypot, np.maximum, np.array
         for _ in range(n):
             pos = get_pos(body, physicsClientId=cid)[0]
@@ -328,6 +335,49 @@ class MuscleWorld:
                          (c01 * r0 + c11 * r1 + c12 * r2) * s,
                          (c02 * r0 + c12 * r1 + c22 * r2) * s)
             apply(body, -1, force, origin, world, physicsClientId=cid)
+            step(physicsClientId=cid)
+        self.time += n * h
+
+    def _advance_planar(self, n: int):
+        """advance() specialised for the common case (2D, no muscle damping, tensions and
+        stiffnesses >= 0, e.g. all linear muscles): the same update on x and z columns with
+        np.dot, ~10% fewer numpy calls. test_sim_physics checks it matches the general loop."""
+        cid, body = self.client, self.body
+        get_pos, get_vel = p.getBasePositionAndOrientation, p.getBaseVelocity
+        apply, step = p.applyExternalForce, p.stepSimulation
+        world = p.WORLD_FRAME
+        origin = (0.0, 0.0, 0.0)
+        kernel = self._kernel
+        h = self.substep
+        c = self.point_damping
+        h2 = h * h
+        base = self.mass + h * c
+        ratio = self.mass / h
+        ax, az = self._anchor_x, self._anchor_z
+        hypot, dot = np.hypot, np.dot
+        for _ in range(n):
+            pos = get_pos(body, physicsClientId=cid)[0]
+            vel = get_vel(body, physicsClientId=cid)[0]
+            v0, v1 = vel[0], vel[2]
+            d0 = ax - pos[0]                          # P -> anchor, x and z columns
+            d1 = az - pos[2]
+            lengths = hypot(d0, d1)
+            q = 1.0 / lengths
+            t, k = kernel(lengths)
+            tq = t * q                                # T / l
+            wq = (k - tq) * q * q                     # (k - T/l) / l^2
+            a = wq * lengths * ((d0 * v0 + d1 * v1) * q)   # (k - T/l)(u.v) / l
+            wd0 = wq * d0
+            gs = float(tq.sum())
+            a00 = dot(wd0, d0) * h2 + base + h2 * gs
+            a01 = dot(wd0, d1) * h2
+            a11 = dot(wq * d1, d1) * h2 + base + h2 * gs
+            cg = c + h * gs
+            r0 = h * (dot(tq, d0) - cg * v0 - h * dot(a, d0))
+            r1 = h * (dot(tq, d1) - cg * v1 - h * dot(a, d1))
+            sc = ratio / (a00 * a11 - a01 * a01)
+            apply(body, -1, ((a11 * r0 - a01 * r1) * sc, 0.0, (a00 * r1 - a01 * r0) * sc),
+                  origin, world, physicsClientId=cid)
             step(physicsClientId=cid)
         self.time += n * h
 

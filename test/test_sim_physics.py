@@ -215,3 +215,23 @@ def test_forces_reported_match_model(worlds):
     lengths = np.linalg.norm(w.anchors - np.array([0.01, 0.0, 0.02]), axis=1)
     assert w.muscle_forces() == pytest.approx(
         (lengths - 0.05) / 0.15 * (np.linspace(0, 1, 6) + 0.1))
+
+
+@pytest.mark.parametrize('name', ['point2d_6', 'point2d_24', 'example_ellipse_10'])
+def test_specialised_planar_loop_matches_general_loop(name):
+    lay = load_layout(name)
+    fast, general = MuscleWorld(lay), MuscleWorld(lay)
+    general.fast_planar = False
+    try:
+        rng = np.random.default_rng(9)
+        for w in (fast, general):
+            w.reset_state([0.01, 0.0, -0.015], [0.2, 0.0, -0.1])
+        for _ in range(5):
+            a = rng.uniform(0, 1, lay.num_muscles)
+            fast.step_control(a)
+            general.step_control(a)
+            assert np.abs(fast.position - general.position).max() < 1e-12
+            assert np.abs(fast.velocity - general.velocity).max() < 1e-9
+    finally:
+        fast.close()
+        general.close()
