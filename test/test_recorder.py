@@ -14,7 +14,7 @@ import sys
 import pytest
 from ruamel.yaml import YAML
 
-from ros_helpers import claim_domain_id, ros_env, start_python, stop, wait_for
+from ros_helpers import claim_domain_id, ros_env, start_python, stop
 from test_recorder_common import (PKG, bag_dirs, check_fields, counts_line, episode_of,
                                   fake_args, finish, read_anyreader, read_mcap,
                                   recorder_args)

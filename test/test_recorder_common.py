@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from ros_helpers import start_python, stop, wait_for  # noqa: F401  (re-exported)
+from ros_helpers import stop, wait_for
 
 from muscle_naf import bag_fake_stack as fake
 

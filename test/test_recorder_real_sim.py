@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import rclpy
 
-from ros_helpers import ROOT, ros_env, start_python, stop, wait_for
+from ros_helpers import ROOT, ros_env, start_python, stop
 from test_recorder_common import bag_dirs, read_anyreader, read_mcap, recorder_args
 
 EPISODES, STEPS = 3, 5
@@ -65,10 +65,10 @@ def test_recording_the_real_simulator(tmp_path):
                              keep('muscle_markers',
                                   lambda m: stamp_key(m.markers[0].header)), VIEW_QOS)
     fb_times = []
-    node.create_subscription(
-        StepFeedback, 'step_feedback', lambda m: fb_times.append((time.time_ns(), (m.episode, m.step,
-                                                                    *stamp_key(m.header)))),
-        STREAM_QOS)
+    node.create_subscription(StepFeedback, 'step_feedback',
+                             lambda m: fb_times.append(
+                                 (time.time_ns(), (m.episode, m.step, *stamp_key(m.header)))),
+                             STREAM_QOS)
     pub_summary = node.create_publisher(EpisodeSummary, 'episode_summary', STREAM_QOS)
     sim = None
     try:
