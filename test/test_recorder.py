@@ -273,3 +273,38 @@ def test_configured_topic_of_any_type_without_episodes(tmp_path):
     messages = read_anyreader(bags[0])
     assert [m.data for _, _, _, m in messages] == [f'hello {i}' for i in range(20)]
     assert {t for t, *_ in messages} == {'/chatter'}
+
+
+def test_replay_all_topics_rerecorded_equal(run, tmp_path):
+    """Record -> replay every topic into namespace 'again' -> record again: same messages."""
+    claim_domain_id()
+    bag = bag_dirs(run['dirs']['episode'])[2]
+    rec = start_python(recorder_args(tmp_path, 'again', 'again', split='run'))
+    replay = subprocess.run(
+        [PY, '-m', 'muscle_naf.bag_replay', str(bag), '--namespace', 'again', '--rate', '4',
+         '--wait-for-subscribers', '30', '--delay', '0.2'],
+        env=ros_env(), capture_output=True, text=True, timeout=90)
+    assert replay.returncode == 0, replay.stdout + replay.stderr
+    rec_out = stop(rec)
+    assert rec.returncode == 0, rec_out
+
+    def content(messages):
+        out = []
+        for topic, msgtype, _t, msg in messages:
+            rel = topic.rsplit('/', 1)[-1]
+            check_fields(topic, msgtype, msg, STEPS)
+            if rel == 'step_feedback':
+                out.append((rel, msg.episode, msg.step, msg.distance, list(msg.excitation)))
+            elif rel == 'excitation':
+                out.append((rel, msg.episode, msg.step, list(msg.excitation)))
+            elif rel == 'excitation_array':
+                out.append((rel, list(msg.data)))
+            else:
+                header = msg.markers[0].header if rel == 'muscle_markers' else msg.header
+                out.append((rel, header.stamp.sec, header.stamp.nanosec))
+        return sorted(out, key=repr)
+    again = bag_dirs(tmp_path)
+    assert [b.name for b in again] == ['again']
+    messages = read_anyreader(again[0])
+    assert {t.rsplit('/', 1)[0] for t, *_ in messages} == {'/again'}
+    assert content(messages) == content(read_anyreader(bag))
