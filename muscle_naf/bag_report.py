@@ -17,7 +17,7 @@ import csv
 import pathlib
 import sys
 
-from muscle_naf.bag_common import BagError, fail, find_bags, one_line, read_bag
+from muscle_naf.bag_common import CD_PREFIX, BagError, fail, find_bags, one_line, read_bag
 
 PROG = 'bag_report'
 REPORT_TYPES = {f'muscle_naf_msgs/msg/{n}' for n in
@@ -25,8 +25,9 @@ REPORT_TYPES = {f'muscle_naf_msgs/msg/{n}' for n in
 
 
 class Episode:
-    def __init__(self, ns, episode):
-        self.ns, self.episode = ns, episode
+    def __init__(self, src, episode):
+        self.src, self.episode = src, episode  # src: (run name, namespace)
+        self.label = src[1]
         self.feedback = {}      # step -> StepFeedback
         self.excitation = {}    # step -> list[float] (MuscleExcitation)
         self.summary = None
@@ -51,16 +52,17 @@ class Episode:
 def collect(bags):
     episodes, layouts = {}, {}
     for bag in bags:
-        messages, _conns, _custom = read_bag(bag, msgtypes=REPORT_TYPES)
+        messages, _conns, custom = read_bag(bag, msgtypes=REPORT_TYPES)
+        run = custom.get(CD_PREFIX + 'run') or bag.parent.name
         for topic, msgtype, _stamp, _raw, msg in messages:
-            ns = topic.rsplit('/', 1)[0] or '/'
+            src = (run, topic.rsplit('/', 1)[0] or '/')
             name = msgtype.rsplit('/', 1)[-1]
             if name == 'MuscleLayout':
-                layouts[ns] = msg
+                layouts[src] = msg
                 continue
             if name not in ('StepFeedback', 'MuscleExcitation', 'EpisodeSummary'):
                 continue
-            ep = episodes.setdefault((ns, int(msg.episode)), Episode(ns, int(msg.episode)))
+            ep = episodes.setdefault((src, int(msg.episode)), Episode(src, int(msg.episode)))
             ep.bags.add(bag.name)
             if name == 'StepFeedback':
                 ep.feedback[int(msg.step)] = msg
@@ -68,12 +70,19 @@ def collect(bags):
                 ep.excitation[int(msg.step)] = [float(x) for x in msg.excitation]
             else:
                 ep.summary = msg
-    return [episodes[k] for k in sorted(episodes)], layouts
+    result = [episodes[k] for k in sorted(episodes)]
+    runs = {ep.src[0] for ep in result}
+    nss = {ep.src[1] for ep in result}
+    for ep in result:  # what tells episodes apart: run and/or namespace
+        parts = ([ep.src[0]] if len(runs) > 1 else []) + ([ep.src[1]] if len(nss) > 1 else [])
+        ep.label = ':'.join(parts)
+    return result, layouts
 
 
 def print_table(episodes, out=sys.stdout):
-    multi_ns = len({e.ns for e in episodes}) > 1
-    head = (f'{"namespace":<12} ' if multi_ns else '') + \
+    multi_ns = any(e.label for e in episodes)
+    width = max([len(e.label) for e in episodes] + [12])
+    head = (f'{"source":<{width}} ' if multi_ns else '') + \
         f'{"episode":>7} {"steps":>6} {"success":>7} {"final_dist":>10} {"total_reward":>12}'
     print(head, file=out)
     print('-' * len(head), file=out)
@@ -82,7 +91,7 @@ def print_table(episodes, out=sys.stdout):
         r = ep.row()
         rows.append((ep, r))
         mark = '' if r['ended'] else ' *'
-        print((f'{ep.ns:<12} ' if multi_ns else '') +
+        print((f'{ep.label:<{width}} ' if multi_ns else '') +
               f'{ep.episode:>7} {r["steps"]:>6} {("yes" if r["success"] else "no"):>7} '
               f'{r["final_distance"]:>10.4f} {r["total_reward"]:>12.4f}{mark}', file=out)
     n_ok = sum(1 for _, r in rows if r['success'])
@@ -104,19 +113,21 @@ def write_plots(episodes, layouts, out_dir: pathlib.Path, max_plots: int):
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     shown = episodes[-max_plots:] if max_plots > 0 else []
+    multi_ns = any(ep.label for ep in episodes)
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    simulated = all(ep.ns in layouts and layouts[ep.ns].control_period > 0 for ep in shown)
+    simulated = all(ep.src in layouts and layouts[ep.src].control_period > 0 for ep in shown)
     for ep in shown:
         steps = sorted(ep.feedback)
         if not steps:
             continue
         if simulated:  # simulated time: step x control period
-            times = [k * layouts[ep.ns].control_period for k in steps]
+            times = [k * layouts[ep.src].control_period for k in steps]
         else:  # no layout: the feedback header stamps
             t0 = _stamp(ep.feedback[steps[0]])
             times = [_stamp(ep.feedback[k]) - t0 for k in steps]
-        ax.plot(times, [ep.feedback[k].distance for k in steps], label=f'ep {ep.episode}')
+        ax.plot(times, [ep.feedback[k].distance for k in steps],
+                label=(f'{ep.label} ' if multi_ns else '') + f'ep {ep.episode}')
     ax.set_xlabel('simulated time in episode (s)' if simulated else
                   'time in episode (s, header stamps)')
     ax.set_ylabel('distance |P - target| (m)')
@@ -138,7 +149,7 @@ def write_plots(episodes, layouts, out_dir: pathlib.Path, max_plots: int):
         grid = np.full((width, len(steps)), np.nan)
         for j, k in enumerate(steps):
             grid[:len(ex[k]), j] = ex[k]
-        layout = layouts.get(ep.ns)
+        layout = layouts.get(ep.src)
         fig, ax = plt.subplots(figsize=(7, 1.5 + 0.3 * width))
         im = ax.imshow(grid, aspect='auto', origin='lower', vmin=0.0, vmax=1.0,
                        cmap='viridis', interpolation='nearest',
@@ -148,10 +159,12 @@ def write_plots(episodes, layouts, out_dir: pathlib.Path, max_plots: int):
             ax.set_yticklabels(list(layout.muscle_names))
         ax.set_xlabel('control step')
         ax.set_ylabel('muscle')
-        ax.set_title(f'Excitations, episode {ep.episode}')
+        ax.set_title(f'Excitations, episode {ep.episode}' + (f' ({ep.label})' if multi_ns else ''))
         fig.colorbar(im, ax=ax, label='excitation')
         fig.tight_layout()
-        path = out_dir / f'excitation_ep{ep.episode:06d}.png'
+        tag = '' if not multi_ns else \
+            ep.label.strip('/').replace('/', '_').replace(':', '_') + '_'
+        path = out_dir / f'excitation_{tag}ep{ep.episode:06d}.png'
         fig.savefig(path, dpi=100)
         plt.close(fig)
         written.append(path)
@@ -207,10 +220,10 @@ def main(argv=None) -> int:
         out_dir.mkdir(parents=True, exist_ok=True)
         with open(out_dir / 'episodes.csv', 'w', newline='', encoding='utf-8') as f:
             writer = csv.writer(f)
-            writer.writerow(['namespace', 'episode', 'steps', 'success', 'final_distance',
+            writer.writerow(['run', 'namespace', 'episode', 'steps', 'success', 'final_distance',
                              'total_reward', 'source', 'ended', 'bags'])
             for ep, r in rows:
-                writer.writerow([ep.ns, ep.episode, r['steps'], int(r['success']),
+                writer.writerow([ep.src[0], ep.src[1], ep.episode, r['steps'], int(r['success']),
                                  f'{r["final_distance"]:.6g}', f'{r["total_reward"]:.6g}',
                                  r['source'], int(r['ended']), ' '.join(sorted(ep.bags))])
         written = write_plots(episodes, layouts, out_dir, args.max_plots)
