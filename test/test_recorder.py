@@ -308,3 +308,15 @@ def test_replay_all_topics_rerecorded_equal(run, tmp_path):
     messages = read_anyreader(again[0])
     assert {t.rsplit('/', 1)[0] for t, *_ in messages} == {'/again'}
     assert content(messages) == content(read_anyreader(bag))
+
+
+def test_report_tells_runs_apart(run, tmp_path):
+    res = subprocess.run([PY, '-m', 'muscle_naf.bag_report', str(run['root']),
+                          '--out', str(tmp_path / 'rep')], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    rows = [r.split() for r in res.stdout.splitlines()]
+    rows = [r for r in rows if len(r) == 6 and r[1].isdigit()]
+    assert sorted((r[0], int(r[1])) for r in rows) == \
+        [(name, e) for name in ('r1', 'r2', 'r3') for e in range(EPISODES)]
+    assert len(list((tmp_path / 'rep').glob('excitation_r?_ep*.png'))) == 3 * EPISODES
