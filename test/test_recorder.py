@@ -320,3 +320,48 @@ def test_report_tells_runs_apart(run, tmp_path):
     assert sorted((r[0], int(r[1])) for r in rows) == \
         [(name, e) for name in ('r1', 'r2', 'r3') for e in range(EPISODES)]
     assert len(list((tmp_path / 'rep').glob('excitation_r?_ep*.png'))) == 3 * EPISODES
+
+
+BEST_EFFORT_POSES = r'''
+import sys, time, rclpy
+from geometry_msgs.msg import PoseStamped
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+rclpy.init()
+node = rclpy.create_node('viewer_pub')
+pub = node.create_publisher(PoseStamped, 'point_mass_pose',
+                            QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+end = time.monotonic() + 30
+while pub.get_subscription_count() < 1 and time.monotonic() < end:
+    time.sleep(0.05)  # a reliable reader does not match: wait for the re-subscription
+time.sleep(0.2)
+for i in range(int(sys.argv[1])):
+    msg = PoseStamped()
+    msg.header.frame_id = 'world'
+    msg.pose.position.x = float(i)
+    pub.publish(msg)
+    time.sleep(0.01)
+print('SENT', flush=True)
+time.sleep(0.3)
+'''
+
+
+def test_best_effort_publisher_is_recorded(tmp_path):
+    """A best-effort publisher on a stack topic: the recorder re-subscribes best-effort and
+    records its messages with the offered (best-effort) QoS in the metadata."""
+    claim_domain_id()
+    rec = start_python(recorder_args(tmp_path, 'be', split='run'))
+    pub = start_python(['-c', BEST_EFFORT_POSES, '20'])
+    out = finish(pub, timeout=60)
+    assert 'SENT' in out, out
+    rec_out = stop(rec)
+    assert rec.returncode == 0, rec_out
+    assert 'best-effort publisher, resubscribing' in rec_out
+    bags = bag_dirs(tmp_path)
+    xs = [m.pose.position.x for t, _, _, m in read_anyreader(bags[0])]
+    # in order, no duplicates; best effort may drop a sample in principle (not seen here)
+    assert xs == sorted(set(xs)) and set(xs) <= {float(i) for i in range(20)}
+    assert len(xs) >= 18, xs
+    info = YAML(typ='safe').load((bags[0] / 'metadata.yaml').read_text())
+    topic = info['rosbag2_bagfile_information']['topics_with_message_count'][0]
+    qos = YAML(typ='safe').load(topic['topic_metadata']['offered_qos_profiles'])
+    assert qos[0]['reliability'] == 2  # best effort
