@@ -54,6 +54,20 @@ def declare(node, name: str, default: Any, description: str, *, low=None, high=N
     return value
 
 
+EXECUTORS = ('events', 'single_threaded')
+
+
+def make_executor(kind: str):
+    """'events': rclpy's C++ EventsExecutor (experimental in Jazzy, several times less
+    overhead per callback, measured in bench/bench_ros_throughput.py); 'single_threaded':
+    the classic Python executor, kept as the conservative fallback."""
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    from rclpy.executors import SingleThreadedExecutor
+    return SingleThreadedExecutor()
+
+
 def to_point(xyz) -> Point:
     return Point(x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2]))
 

@@ -265,6 +265,8 @@ def main(args=None):
     node = None
     try:
         node = MuscleSimNode()
+        # The classic executor: Jazzy's experimental EventsExecutor left this node's service
+        # unanswered and ignored Ctrl-C when we tried it (the agent node uses it fine).
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
-from muscle_naf.ros_common import (FRAME_ID, LATCHED_QOS, STREAM_QOS, declare, from_point,
+from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS, declare, from_point, make_executor,
                                    sigterm_as_keyboard_interrupt)
 from muscle_naf_msgs.msg import EpisodeSummary, MuscleExcitation, MuscleLayout, StepFeedback
 from naf_agent_node.agent import CheckpointError, NAFAgent
@@ -75,6 +75,8 @@ class NafAgentNode(Node):
                                    'Wall time (s) without feedback after which a simulator is '
                                    'considered gone and its partial episode discarded.',
                                    low=0.1, high=3600.0)
+        self.executor_kind = declare(self, 'executor', 'events', 'rclpy executor.',
+                                     choices=list(EXECUTORS))
         self.config = load_agent_config(config_path or None, [o for o in overrides if o])
         self.run_dir.mkdir(parents=True, exist_ok=True)
 
@@ -286,7 +288,7 @@ def main(args=None):
     code = 0
     try:
         node = NafAgentNode()
-        executor = SingleThreadedExecutor()
+        executor = make_executor(node.executor_kind)
         executor.add_node(node)
         while rclpy.ok() and not node.finished:
             executor.spin_once(timeout_sec=0.1)
