@@ -95,7 +95,17 @@ def run_sb3(args, env, eval_env):
         from stable_baselines3.common.noise import NormalActionNoise
         n = env.action_space.shape[0]
         kw['action_noise'] = NormalActionNoise(np.zeros(n), 0.1 * np.ones(n))
-    model = algo('MlpPolicy', env, seed=args.seed, verbose=0, device='cpu', **kw)
+    import gymnasium as gym
+
+    class _InfoRename(gym.Wrapper):
+        # our info['episode'] is an int; SB3 reads info['episode'] as Monitor's dict
+        def step(self, action):
+            o, r, te, tr, info = self.env.step(action)
+            info = dict(info)
+            info['episode_index'] = info.pop('episode', None)
+            return o, r, te, tr, info
+
+    model = algo('MlpPolicy', _InfoRename(env), seed=args.seed, verbose=0, device='cpu', **kw)
     curve = []
     state = {'train_wall': 0.0, 't0': None}
 

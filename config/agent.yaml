@@ -1,4 +1,7 @@
 # NAF agent hyper-parameters: ONE set for every environment (the paper did the same).
+# These are the benchmark's settings (docs/RESULTS.md): the paper's values plus a linear lr
+# decay and the d_thres curriculum. The paper's reference configuration is
+#   --set lr_end=0 --set curriculum=false
 # Read by `python -m naf_agent_node.train` and by the ROS agent node (naf_agent_node).
 # Sections are for reading only: they are flattened, so every key is unique across them.
 # Override from the command line: --set key=value (e.g. --set lr=0.001 --set hidden_mu=[64,64]).
@@ -15,6 +18,9 @@ network:
   l_preact_clip: 0.0        # clamp L's raw outputs to [-c, c] (0 = off)
 learning:
   lr: 0.01                  # Adam (paper)
+  lr_end: 0.0005            # > 0: linear decay lr -> lr_end over lr_decay_steps updates (0 = off;
+                            # the paper's constant 0.01: --set lr_end=0)
+  lr_decay_steps: 100000
   adam_eps: 1.0e-8
   gamma: 0.99               # (paper)
   batch_size: 32
@@ -39,12 +45,12 @@ exploration:                # Ornstein-Uhlenbeck noise on mu's output, reset eve
   ou_anneal_steps: 100000   # linear annealing of sigma over this many env steps
   ou_dt: 0.1
 curriculum:                 # d_thres curriculum (paper's discussion): the env applies it
-  curriculum: false
+  curriculum: true          # (paper reference configuration: --set curriculum=false)
   curriculum_initial_threshold: 0.0   # 0 = start from the env's own threshold
   curriculum_window: 100
   curriculum_success_rate: 0.9
   curriculum_factor: 0.8
-  curriculum_min_threshold: 0.0
+  curriculum_min_threshold: 0.0005   # m (0.5 mm)
 run:
   checkpoint_interval: 10000
   checkpoint_buffer: true   # store the back buffer in checkpoints (exact resume)

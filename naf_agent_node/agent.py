@@ -313,6 +313,14 @@ class NAFAgent:
         frac = min(1.0, max(0.0, t / c.ou_anneal_steps))
         return c.ou_sigma_start + (c.ou_sigma_end - c.ou_sigma_start) * frac
 
+    def current_lr(self) -> float:
+        """Adam's learning rate now: lr, or linear decay lr -> lr_end over lr_decay_steps."""
+        c = self.config
+        if c.lr_end <= 0:
+            return c.lr
+        frac = min(1.0, self.updates / c.lr_decay_steps)
+        return c.lr + (c.lr_end - c.lr) * frac
+
     # -------------------------------------------------------------- acting
     def mu(self, obs) -> np.ndarray:
         """Greedy action mu(s) (float64, in [low, high]) computed in numpy."""
@@ -609,7 +617,7 @@ class NAFAgent:
                 torch._foreach_mul_(grads, c.grad_clip / (stats[3] + 1e-6))
         torch._foreach_add_(self._steps, 1)
         torch._fused_adam_(params, grads, self._exp_avgs, self._exp_avg_sqs, [], self._steps,
-                           amsgrad=False, lr=c.lr, beta1=self._betas[0], beta2=self._betas[1],
+                           amsgrad=False, lr=self.current_lr(), beta1=self._betas[0], beta2=self._betas[1],
                            weight_decay=0.0, eps=c.adam_eps, maximize=False,
                            grad_scale=None, found_inf=None)
         self.updates += 1

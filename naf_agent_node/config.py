@@ -42,6 +42,8 @@ class AgentConfig:
     l_preact_clip: float = 0.0       # clamp L's raw outputs to [-c, c] (0 = off): anti-explosion
     # --- learning ---
     lr: float = 0.01
+    lr_end: float = 0.0              # > 0: decay lr linearly to lr_end over lr_decay_steps updates
+    lr_decay_steps: int = 100000
     adam_eps: float = 1e-8
     gamma: float = 0.99
     batch_size: int = 32
@@ -102,6 +104,8 @@ class AgentConfig:
         need(self.l_diag_eps > 0, 'l_diag_eps', 'must be > 0 (strictly positive diagonal)')
         need(self.l_preact_clip >= 0, 'l_preact_clip', 'must be >= 0')
         need(self.lr > 0, 'lr', 'must be > 0')
+        need(self.lr_end >= 0, 'lr_end', 'must be >= 0 (0 = constant lr)')
+        need(self.lr_decay_steps >= 1, 'lr_decay_steps', 'must be >= 1')
         need(self.adam_eps > 0, 'adam_eps', 'must be > 0')
         need(0 <= self.gamma < 1, 'gamma', 'must be in [0, 1)')
         need(self.batch_size >= 1, 'batch_size', 'must be >= 1')

@@ -1,0 +1,107 @@
+"""Trainer / evaluator on the real env (point2d_6): learning beats random; CLIs; resume."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+envs = pytest.importorskip('muscle_sim_node.envs')
+
+from naf_agent_node import evaluate as evaluate_cli  # noqa: E402
+from naf_agent_node import train as train_cli  # noqa: E402
+from naf_agent_node.agent import NAFAgent  # noqa: E402
+from naf_agent_node.config import load_agent_config  # noqa: E402
+from naf_agent_node.envutil import (env_dims, get_success_threshold, make_curriculum_env,  # noqa: E402
+                                    make_env)
+from naf_agent_node.evaluation import (evaluate_agent, random_policy, run_episodes,  # noqa: E402
+                                       summarize_final_distances)
+from naf_agent_node.train import Trainer  # noqa: E402
+
+torch.set_num_threads(1)
+
+# A short run: the shipped config, with the exploration schedule compressed to the budget.
+SHORT_STEPS = 6000
+SHORT = ['ou_anneal_steps=6000', 'ou_sigma_start=0.2']
+
+
+def test_short_training_beats_random_policy():
+    env, ev = make_env('point2d_6'), make_env('point2d_6')
+    d, n, lo, hi = env_dims(env)
+    agent = NAFAgent(d, n, load_agent_config(None, SHORT), seed=0, action_low=lo, action_high=hi)
+    Trainer(agent, env, None, seed=0, progress=False).run(SHORT_STEPS)
+    assert agent.total_steps == SHORT_STEPS and agent.updates > 0.9 * SHORT_STEPS
+    naf = evaluate_agent(agent, ev, episodes=40, seed=777).summary()
+    rnd = run_episodes(ev, random_policy(ev.action_space, 0), 40, seed=777).summary()
+    print('NAF', naf, 'random', rnd)
+    assert naf['mean'] < 0.6 * rnd['mean'], (naf['mean'], rnd['mean'])
+
+
+def test_summarize_final_distances():
+    s = summarize_final_distances([0.003, 0.004, 0.0, 0.012], threshold=0.005)
+    assert s['n'] == 4 and s['success_rate'] == 0.75
+    assert s['rmse'] == pytest.approx(np.sqrt(np.mean(np.square([0.003, 0.004, 0.0, 0.012]))))
+    assert s['median'] == pytest.approx(0.0035) and s['max'] == 0.012
+    assert summarize_final_distances([], 0.1)['n'] == 0
+
+
+def test_curriculum_env_applies_threshold():
+    env = make_curriculum_env('point2d_6')
+    assert get_success_threshold(env) == pytest.approx(0.005)
+    env.set_success_threshold(0.5)               # huge: any step succeeds
+    env.reset(seed=0)
+    _, r, term, trunc, info = env.step(np.zeros(6, np.float32))
+    assert term and info['success'] and r == 5.0
+    env.set_success_threshold(1e-9)              # impossible: never terminal
+    env.reset(seed=1)
+    _, r, term, _, info = env.step(np.zeros(6, np.float32))
+    assert not term and not info['success'] and r in (1.0, -1.0)
+
+
+def _run(cli, argv, capsys):
+    code = cli.main(argv)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_train_and_evaluate_cli_resume_and_errors(tmp_path, capsys):
+    rd = tmp_path / 'run'
+    code, out, err = _run(train_cli, ['--env', 'point2d_6', '--steps', '400', '--seed', '1',
+                                      '--run-dir', str(rd), '--eval-episodes', '3',
+                                      '--ood-episodes', '2', '--quiet',
+                                      '--set', 'checkpoint_interval=200'], capsys)
+    assert code == 0, err
+    res = json.loads(out)
+    assert res['total_steps'] == 400 and res['eval']['n'] == 3
+    assert 'gap_rmse' in res['out_of_domain'] or 'skipped' in res['out_of_domain']
+    for f in ('episodes.csv', 'checkpoint_final.pt', 'eval.json', 'learning_curve.png',
+              'error_histogram.png', 'trajectories.png', 'config.json'):
+        assert (rd / f).exists(), f
+    assert list((rd / 'checkpoints').glob('step_*.pt'))
+    # resume: counters continue up to the new total
+    code, out, err = _run(train_cli, ['--env', 'point2d_6', '--steps', '600', '--resume',
+                                      str(rd / 'checkpoint_final.pt'), '--run-dir', str(rd),
+                                      '--eval-episodes', '2', '--ood-episodes', '0', '--quiet',
+                                      '--no-plots'], capsys)
+    assert code == 0, err
+    res2 = json.loads(out)
+    assert res2['total_steps'] == 600 and res2['updates'] > 400 - 200
+    assert res2['episodes'] >= res['episodes']
+    # evaluate CLI
+    code, out, err = _run(evaluate_cli, ['--checkpoint', str(rd / 'checkpoint_final.pt'),
+                                         '--env', 'point2d_6', '--episodes', '2'], capsys)
+    assert code == 0, err
+    assert json.loads(out)['total_steps'] == 600
+    # errors: one line, exit code 2
+    for cli, argv in [
+        (train_cli, ['--env', 'point2d_6', '--set', 'nope=1']),
+        (train_cli, ['--env', 'point2d_6', '--set', 'lr=-3']),
+        (train_cli, ['--env', 'no_such_env_v9', '--steps', '10']),
+        (train_cli, ['--env', 'point2d_6', '--steps', 'many']),
+        (train_cli, ['--env', 'point2d_24', '--resume', str(rd / 'checkpoint_final.pt')]),
+        (train_cli, ['--env', 'point2d_6', '--config', str(tmp_path / 'missing.yaml')]),
+        (evaluate_cli, ['--checkpoint', str(tmp_path / 'nope.pt'), '--env', 'point2d_6']),
+        (evaluate_cli, ['--checkpoint', str(rd / 'episodes.csv'), '--env', 'point2d_6']),
+    ]:
+        code, out, err = _run(cli, argv, capsys)
+        assert code == 2, (argv, err)
+        assert err.count('\n') == 1 and 'error' in err, err
