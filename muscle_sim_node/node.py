@@ -13,6 +13,7 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import ColorRGBA, Float64MultiArray
@@ -76,7 +77,12 @@ class MuscleSimNode(Node):
         self.task = MuscleTask(self.layout, seed=None if seed < 0 else seed)
         self.bad_input = ThrottledCounter(self.get_logger(), self.get_clock())
 
-        self.pub_feedback = self.create_publisher(StepFeedback, 'step_feedback', STREAM_QOS)
+        # A controller that joins late gets the current feedback at once (not after the
+        # timeout): the step-0 message of the first episode is usually published before
+        # anyone has matched.
+        self.pub_feedback = self.create_publisher(
+            StepFeedback, 'step_feedback', STREAM_QOS,
+            event_callbacks=PublisherEventCallbacks(matched=self.on_feedback_matched))
         self.pub_layout = self.create_publisher(MuscleLayout, 'muscle_layout', LATCHED_QOS)
         self.pub_target = self.create_publisher(PoseStamped, 'target_pose', VIEW_QOS)
         self.pub_point = self.create_publisher(PoseStamped, 'point_mass_pose', VIEW_QOS)
@@ -186,6 +192,10 @@ class MuscleSimNode(Node):
         return response
 
     # --- timers ---------------------------------------------------------------------------
+    def on_feedback_matched(self, info):
+        if info.current_count_change > 0 and self.last_feedback is not None:
+            self.pub_feedback.publish(self.last_feedback)
+
     def check_timeout(self):
         if self.last_feedback is not None and \
                 time.monotonic() - self.last_progress > self.feedback_timeout:
