@@ -7,6 +7,7 @@ excitation (zero-order hold). See docs/ARCHITECTURE.md for the topics.
 """
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -16,7 +17,7 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from std_msgs.msg import ColorRGBA, Float64MultiArray
+from std_msgs.msg import ColorRGBA, Float64, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
 from muscle_naf.ros_common import (FRAME_ID, LATCHED_QOS, STREAM_QOS, VIEW_QOS,
@@ -92,6 +93,9 @@ class MuscleSimNode(Node):
         self.create_subscription(Float64MultiArray, 'excitation_array', self.on_excitation_array,
                                  STREAM_QOS)
         self.create_service(ResetEpisode, 'reset_episode', self.on_reset_episode)
+        self.create_subscription(Float64, 'success_threshold', self.on_success_threshold,
+                                 LATCHED_QOS)
+        self.pending_threshold = None
 
         self.last_feedback: StepFeedback | None = None
         self.last_progress = time.monotonic()
@@ -112,6 +116,9 @@ class MuscleSimNode(Node):
 
     # --- episode flow -------------------------------------------------------------------
     def start_episode(self, target):
+        if self.pending_threshold is not None:  # never change the rule mid-episode
+            self.task.set_success_threshold(self.pending_threshold)
+            self.pending_threshold = None
         self.publish_result(self.task.reset(target))
         self.counts['episodes'] += 1
 
@@ -174,6 +181,13 @@ class MuscleSimNode(Node):
             self.held_excitation = excitation
         else:
             self.advance(excitation)
+
+    def on_success_threshold(self, msg: Float64):
+        # d_thres curriculum from the agent; applied from the next episode on.
+        if not (math.isfinite(msg.data) and 0.0 < msg.data <= 1.0):
+            self.bad_input.add('rejected_threshold', f'success_threshold {msg.data} not in (0, 1] m')
+            return
+        self.pending_threshold = float(msg.data)
 
     def on_reset_episode(self, request, response):
         target = None

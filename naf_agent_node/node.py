@@ -17,6 +17,7 @@ import numpy as np
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from std_msgs.msg import Float64
 
 from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS, declare, from_point, make_executor,
                                    sigterm_as_keyboard_interrupt)
@@ -33,6 +34,7 @@ class Stream:
     namespace: str
     publisher: object = None
     summary_publisher: object = None
+    threshold_publisher: object = None
     layout: MuscleLayout | None = None
     episode: int = -1           # simulator episode being played, -1 before the first
     step: int = -1              # last step index answered
@@ -90,6 +92,9 @@ class NafAgentNode(Node):
             # record of its episodes (one recorder per namespace).
             s.summary_publisher = self.create_publisher(EpisodeSummary, prefix + 'episode_summary',
                                                         STREAM_QOS)
+            # d_thres curriculum: the agent decides, the simulator applies (latched).
+            s.threshold_publisher = self.create_publisher(Float64, prefix + 'success_threshold',
+                                                          LATCHED_QOS)
             self.create_subscription(MuscleLayout, prefix + 'muscle_layout',
                                      lambda m, s=s: self.on_layout(s, m), LATCHED_QOS)
             self.create_subscription(StepFeedback, prefix + 'step_feedback',
@@ -121,6 +126,9 @@ class NafAgentNode(Node):
         stream.layout = msg
         if self.agent is None:
             self.agent = self.make_agent(obs_dim=3, act_dim=len(msg.muscle_names))
+            self.agent.set_success_threshold(float(msg.success_threshold))
+            self.published_threshold = None
+            self.publish_threshold()
         elif self.agent.act_dim != len(msg.muscle_names):
             self.get_logger().error(
                 f"simulator '{stream.namespace}' has {len(msg.muscle_names)} muscles, the agent "
@@ -181,6 +189,7 @@ class NafAgentNode(Node):
         learning = self.mode == 'train' and not self.evaluating
         if learning:
             self.agent.end_episode(s.index, success=bool(fb.terminal))
+            self.publish_threshold()
         s.obs, s.step = None, fb.step
         mode = 'evaluate' if self.evaluating else self.mode
         summary = EpisodeSummary(episode=fb.episode, mode=mode, env_namespace=s.namespace,
@@ -234,6 +243,16 @@ class NafAgentNode(Node):
         print(f"EVALUATION n={stats['n']} rmse_mm={stats['rmse'] * 1000:.3f} "
               f"success_rate={stats['success_rate']:.3f}", flush=True)
         self.finished = True
+
+    def publish_threshold(self):
+        threshold = self.agent.success_threshold
+        if self.mode != 'train' or threshold is None or threshold == self.published_threshold:
+            return
+        for s in self.streams:
+            s.threshold_publisher.publish(Float64(data=float(threshold)))
+        if self.published_threshold is not None:
+            self.get_logger().info(f'curriculum: success threshold now {threshold * 1000:.2f} mm')
+        self.published_threshold = threshold
 
     def maybe_checkpoint(self):
         if self.agent.total_steps - self.last_checkpoint_step >= self.config.checkpoint_interval:

@@ -203,3 +203,30 @@ def test_bad_configuration_exits_2_with_a_clear_message():
     out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 2, out
     assert 'no_such_env' in out and 'Traceback' not in out
+
+
+def test_success_threshold_topic_applies_from_the_next_episode(sim_factory, client):
+    """The agent's d_thres curriculum reaches the simulator as a latched topic."""
+    from std_msgs.msg import Float64
+    from muscle_naf.ros_common import LATCHED_QOS
+    sim_factory('point2d_6', '-p', 'seed:=6', '-p', 'feedback_timeout:=30.0')
+    c = client()
+    c.wait_ready()
+    c.spin_until(lambda: c.feedback, 10, 'step 0')
+    pub = c.node.create_publisher(Float64, 'success_threshold', LATCHED_QOS)
+    pub.publish(Float64(data=float('nan')))   # refused and counted
+    c.spin_until(lambda: int(c.diagnostics.get('rejected_threshold', 0)) == 1, 5, 'diagnostics')
+    pub.publish(Float64(data=0.2))            # 20 cm: every in-domain target is "reached"
+    c.spin_for(0.5)
+    episode = c.feedback[-1].episode
+    n = len(c.feedback)
+    c.send(episode, 0, [0.0] * 6)
+    fb = c.next_feedback(n)
+    assert fb.step == 1  # the running episode keeps its rule (5 mm)
+    assert fb.terminal == (fb.distance <= 0.005)
+    start = c.reset()  # next episode: 0.2 m applies
+    assert start.success
+    n = len(c.feedback)
+    c.send(start.feedback.episode, 0, [0.0] * 6)
+    fb = c.spin_until(lambda: next((f for f in c.feedback[n:] if f.step == 1), None), 5, 'step 1')
+    assert fb.terminal and fb.reward == 5.0
