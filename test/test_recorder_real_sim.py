@@ -6,7 +6,6 @@ message, each in the bag of its episode; the sim starts the next episode right a
 last step, so this also checks the attribution of poses/markers at episode boundaries.
 """
 import collections
-import os
 import pathlib
 import subprocess
 import sys
@@ -20,9 +19,6 @@ from ros_helpers import ROOT, ros_env, start_python, stop
 from test_recorder_common import bag_dirs, read_anyreader, read_mcap, recorder_args
 
 EPISODES, STEPS = 3, 5
-# The sim's executor (parameter being added to muscle_sim_node; ignored where undeclared):
-# MUSCLE_NAF_SIM_EXECUTOR=events tries rclpy's EventsExecutor.
-SIM_EXECUTOR = os.environ.get('MUSCLE_NAF_SIM_EXECUTOR', 'single_threaded')
 
 
 def executable(name):
@@ -77,17 +73,19 @@ def test_recording_the_real_simulator(tmp_path):
         sim = subprocess.Popen(
             [executable('muscle_sim_node'), '--ros-args', '--params-file',
              str(ROOT / 'config' / 'point2d_6.yaml'), '-p', f'max_episode_steps:={STEPS}',
-             '-p', 'visualization_period:=0.0', '-p', 'seed:=3', '-p', 'feedback_timeout:=1.0',
-             '-p', f'executor:={SIM_EXECUTOR}'],
+             '-p', 'visualization_period:=0.0', '-p', 'seed:=3', '-p', 'feedback_timeout:=1.0'],
             env=ros_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         layout = client.wait_ready(timeout=60)
         m = len(layout.muscle_names)
         client.spin_until(lambda: client.pub.get_subscription_count() >= 2, 30,
                           'sim and recorder subscribed to excitation')
-        # start-up: wait for a republished step 0 (everyone matched by then), then a quiet
-        # moment; from t_b on, every message is caused by our excitations.
-        client.spin_until(lambda: len(client.feedback) >= 2, 30, 'republished step 0')
-        client.spin_for(0.2)
+        # start-up: wait until the recorder got a step_feedback from the sim (it opens its
+        # first bag then: its readers are matched; the sim republishes its current feedback
+        # to a controller that matches, or after feedback_timeout), then a quiet moment;
+        # from t_b on, every message is caused by our excitations.
+        client.spin_until(lambda: client.feedback and (out / 'sim_ep000000').exists(), 30,
+                          'step 0 at the client and the recorder')
+        client.spin_for(0.5)
         t_b = time.time_ns()
         sent = []
         for _ in range(EPISODES):
