@@ -31,6 +31,8 @@ setup(
             'naf_agent_node = naf_agent_node.node:main',
             'episode_recorder = muscle_naf.recorder:main',
             'muscle_naf_bringup = muscle_naf.bringup:entry',
+            'bag_replay = muscle_naf.bag_replay:main',
+            'bag_report = muscle_naf.bag_report:main',
         ],
     },
 )

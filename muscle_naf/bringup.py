@@ -135,14 +135,7 @@ def main(argv=None) -> int:
     namespaces = [f'env_{i}' for i in range(args.num_sims)] if args.num_sims > 1 else ['']
     procs: list[Process] = []
     try:
-        for i, ns in enumerate(namespaces):
-            ros = ['--ros-args', '--params-file', str(sim_params), '-p', f'seed:={args.seed + i}',
-                   '-p', 'mode:=lockstep']
-            if ns:
-                ros += ['-r', f'__ns:=/{ns}']
-            procs.append(Process(f'sim{i}', [executable('muscle_sim_node'), *ros], env,
-                                 run_dir / 'logs'))
-        if not args.no_record:  # one recorder per simulator namespace
+        if not args.no_record:  # one recorder per namespace, first: it misses nothing
             for i, ns in enumerate(namespaces):
                 rec = ['--ros-args', '-p', f'output_dir:={run_dir / "bags" / (ns or "env")}',
                        '-p', f'run_name:={run_dir.name}']
@@ -150,6 +143,13 @@ def main(argv=None) -> int:
                     rec += ['-r', f'__ns:=/{ns}']
                 procs.append(Process(f'recorder{i}', [executable('episode_recorder'), *rec], env,
                                      run_dir / 'logs'))
+        for i, ns in enumerate(namespaces):
+            ros = ['--ros-args', '--params-file', str(sim_params), '-p', f'seed:={args.seed + i}',
+                   '-p', 'mode:=lockstep']
+            if ns:
+                ros += ['-r', f'__ns:=/{ns}']
+            procs.append(Process(f'sim{i}', [executable('muscle_sim_node'), *ros], env,
+                                 run_dir / 'logs'))
         agent_ros = ['--ros-args', '-p', f'mode:={args.mode}', '-p', f'config:={agent_config}',
                      '-p', f'run_dir:={run_dir}', '-p', f'seed:={args.seed}',
                      '-p', f'train_steps:={args.steps}',

@@ -83,3 +83,34 @@ def test_bringup_ctrl_c_saves_a_checkpoint(tmp_path):
     assert proc.returncode == 130, out
     agent = NAFAgent.load(tmp_path / 'checkpoint_latest.pt')
     assert agent.total_steps > 0 and agent.episodes >= 1
+
+
+def test_recorder_started_by_bringup_captures_the_real_agents_episodes(tmp_path):
+    """Issue 6 with the real nodes: each finished episode's bag holds its whole lock-step
+    exchange (feedback for steps 0..N, N excitations, one summary)."""
+    from rosbags.highlevel import AnyReader
+    from muscle_naf.bag_common import build_typestore  # the stack's types, custom ones too
+    res = bringup('train', '--env', 'point2d_6', '--steps', '600', '--eval-episodes', '0',
+                  '--run-dir', str(tmp_path), '--seed', '5', '--set', 'warmup_steps=100')
+    assert res.returncode == 0, res.stdout + res.stderr
+    rows = read_csv_rows(tmp_path / 'episodes_train.csv')
+    assert len(rows) >= 3
+    bags = sorted((tmp_path / 'bags' / 'env').iterdir())
+    for row in rows:
+        episode, steps = int(row[2]), int(row[3])
+        bag = next(b for b in bags if b.name.endswith(f'_ep{episode:06d}'))
+        with AnyReader([bag], default_typestore=build_typestore()) as reader:
+            seen = {'step_feedback': set(), 'excitation': set(), 'episode_summary': 0}
+            for conn, _, raw in reader.messages():
+                name = conn.topic.rsplit('/', 1)[-1]
+                if name in ('step_feedback', 'excitation'):
+                    msg = reader.deserialize(raw, conn.msgtype)
+                    assert msg.episode == episode
+                    seen[name].add(msg.step)
+                elif name == 'episode_summary':
+                    msg = reader.deserialize(raw, conn.msgtype)
+                    assert msg.episode == episode and msg.steps == steps
+                    seen[name] += 1
+        assert seen['step_feedback'] == set(range(steps + 1)), (episode, steps)
+        assert seen['excitation'] == set(range(steps)), (episode, steps)
+        assert seen['episode_summary'] == 1
