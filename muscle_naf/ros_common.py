@@ -103,3 +103,66 @@ class ThrottledCounter:
         if now - self._last_log.get(kind, -math.inf) >= self._period:
             self._last_log[kind] = now
             self._logger.warning(f'{kind} (#{self.counts[kind]}): {detail}')
+
+
+# --- checkpoints (shared by the agent node and the bringup's pre-start validation) ----------
+PREVIOUS_CHECKPOINT = 'checkpoint_previous.pt'
+
+
+def checkpoint_candidates(path, fallback: bool) -> list:
+    """`path`, then (if fallback) the checkpoint_previous.pt next to it."""
+    import pathlib
+    first = pathlib.Path(path)
+    out = [first]
+    previous = first.parent / PREVIOUS_CHECKPOINT
+    if fallback and previous.resolve() != first.resolve():
+        out.append(previous)
+    return out
+
+
+def load_checkpoint_with_fallback(path, fallback: bool, warn=print, read_only: bool = False):
+    """Load a NAF checkpoint safely (torch.load(weights_only=True) inside NAFAgent); if it is
+    missing, truncated or corrupt and `fallback` is set, use checkpoint_previous.pt next to it.
+
+    Returns (agent or None if read_only, path used, [paths found bad]); raises
+    CheckpointError (one line, naming every file tried) when none is usable."""
+    from naf_agent_node.agent import CheckpointError, NAFAgent
+    bad, reasons = [], []
+    candidates = checkpoint_candidates(path, fallback)
+    for candidate in candidates:
+        if candidate is not candidates[0] and not candidate.is_file():
+            continue
+        try:
+            agent = None
+            if read_only:
+                NAFAgent.read_checkpoint(candidate)
+            else:
+                agent = NAFAgent.load(candidate)
+        except CheckpointError as err:
+            bad.append(candidate)
+            reasons.append(str(err))
+            continue
+        if bad:
+            warn(f'{reasons[0]}; using the previous good checkpoint {candidate}')
+        return agent, candidate, bad
+    raise CheckpointError('; '.join(reasons) + ('' if len(reasons) > 1 or not fallback
+                                                else f' (and no {PREVIOUS_CHECKPOINT} to fall back to)'))
+
+
+def rotate_checkpoint(latest, previous):
+    """Make `previous` the current `latest` (a hard link: `latest` never disappears)."""
+    import os
+    import pathlib
+    latest, previous = pathlib.Path(latest), pathlib.Path(previous)
+    if not latest.is_file():
+        return
+    tmp = previous.with_name(previous.name + '.link')
+    try:
+        if tmp.exists():
+            tmp.unlink()
+        os.link(latest, tmp)
+        os.replace(tmp, previous)
+    except OSError:  # no hard links on this file system: a copy
+        import shutil
+        shutil.copyfile(latest, tmp)
+        os.replace(tmp, previous)

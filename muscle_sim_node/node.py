@@ -76,6 +76,9 @@ class MuscleSimNode(Node):
             overrides['reset_point_mass'] = reset_mode == 'true'
         self.layout = load_layout(env, **overrides)
         self.task = MuscleTask(self.layout, seed=None if seed < 0 else seed)
+        # ResetEpisode targets outside the motion domain are accepted (the paper's
+        # out-of-domain test), but not absurd ones: at most this far from the origin (m).
+        self.max_target_radius = 10.0 * float(np.max(np.linalg.norm(self.layout.anchors, axis=1)))
         self.bad_input = ThrottledCounter(self.get_logger(), self.get_clock())
 
         # A controller that joins late gets the current feedback at once (not after the
@@ -192,10 +195,16 @@ class MuscleSimNode(Node):
     def on_reset_episode(self, request, response):
         target = None
         if request.use_target:
+            problem = None
             if not is_finite_point(request.target):
-                self.bad_input.add('rejected_reset_target', 'non-finite reset target')
+                problem = 'target has a non-finite coordinate'
+            elif np.linalg.norm(from_point(request.target)) > self.max_target_radius:
+                problem = (f'target is {np.linalg.norm(from_point(request.target)):.3g} m from the '
+                           f'origin, more than {self.max_target_radius:.3g} m (10x the anchors)')
+            if problem is not None:
+                self.bad_input.add('rejected_reset_target', f'reset_episode: {problem}')
                 response.success = False
-                response.message = 'target has a non-finite coordinate'
+                response.message = problem
                 response.feedback = self.last_feedback or StepFeedback()
                 return response
             target = from_point(request.target)

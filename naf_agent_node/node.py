@@ -19,8 +19,9 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float64
 
-from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS, declare, from_point, make_executor,
-                                   sigterm_as_keyboard_interrupt)
+from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS, declare, from_point,
+                                   load_checkpoint_with_fallback, make_executor,
+                                   rotate_checkpoint, sigterm_as_keyboard_interrupt)
 from muscle_naf_msgs.msg import EpisodeSummary, MuscleExcitation, MuscleLayout, StepFeedback
 from naf_agent_node.agent import CheckpointError, NAFAgent
 from naf_agent_node.config import ConfigError, load_agent_config
@@ -39,10 +40,12 @@ class Stream:
     episode: int = -1           # simulator episode being played, -1 before the first
     step: int = -1              # last step index answered
     obs: np.ndarray | None = None
+    target: np.ndarray | None = None   # target of the episode being played (obs of step 0)
     action: np.ndarray | None = None
     last_sent: MuscleExcitation | None = None
     total_reward: float = 0.0
     last_message: float = field(default_factory=time.monotonic)
+    lost_since: float | None = None     # monotonic time the simulator was declared gone
 
 
 class NafAgentNode(Node):
@@ -81,8 +84,17 @@ class NafAgentNode(Node):
                                      choices=list(EXECUTORS))
         self.config = load_agent_config(config_path or None, [o for o in overrides if o])
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        # Fault bookkeeping (training.json, log): what was lost and how long recovery took.
+        self.faults = {'episodes_discarded': 0, 'steps_discarded': 0, 'simulator_timeouts': 0,
+                       'simulator_restarts': 0, 'recovery_s': []}
+        # False while checkpoint_latest.pt in run_dir is known to be bad: it is then not
+        # rotated into checkpoint_previous.pt (which may be the only good one).
+        self.latest_is_good = True
 
         self.agent: NAFAgent | None = None
+        if self.checkpoint:  # before any traffic: a bad file ends the node at once (exit 2)
+            self.agent = self.load_checkpoint()
+        self.threshold_started = False
         self.streams = []
         for i, ns in enumerate(namespaces):
             prefix = f'{ns.strip("/")}/' if ns.strip('/') else ''
@@ -126,44 +138,86 @@ class NafAgentNode(Node):
         stream.layout = msg
         if self.agent is None:
             self.agent = self.make_agent(obs_dim=3, act_dim=len(msg.muscle_names))
-            self.agent.set_success_threshold(float(msg.success_threshold))
-            self.published_threshold = None
-            self.publish_threshold()
-        elif self.agent.act_dim != len(msg.muscle_names):
+        if self.agent.act_dim != len(msg.muscle_names):
             self.get_logger().error(
                 f"simulator '{stream.namespace}' has {len(msg.muscle_names)} muscles, the agent "
                 f'{self.agent.act_dim}: ignoring it')
             stream.layout = None
+            return
+        if not self.threshold_started:
+            self.threshold_started = True
+            self.agent.set_success_threshold(float(msg.success_threshold))
+            self.published_threshold = None
+            self.publish_threshold()
 
-    def make_agent(self, obs_dim, act_dim) -> NAFAgent:
-        if self.checkpoint:
-            agent = NAFAgent.load(self.checkpoint)
-            self.get_logger().info(f'loaded {self.checkpoint} ({agent.total_steps} steps)')
-        elif self.mode != 'train':
-            raise ConfigError(f'mode {self.mode} needs the checkpoint parameter')
-        else:
-            agent = NAFAgent(obs_dim, act_dim, self.config, seed=self.seed)
+    def load_checkpoint(self) -> NAFAgent:
+        """The `checkpoint` parameter; in train mode a bad file falls back to the
+        checkpoint_previous.pt next to it (one clear warning, no traceback)."""
+        def warn(text):
+            self.get_logger().warning(text)
+        agent, used, bad = load_checkpoint_with_fallback(self.checkpoint,
+                                                         fallback=self.mode == 'train', warn=warn)
+        if any(pathlib.Path(b).resolve() == (self.run_dir / 'checkpoint_latest.pt').resolve()
+               for b in bad):
+            self.latest_is_good = False
+        self.get_logger().info(f'loaded {used} ({agent.total_steps} steps, '
+                               f'{agent.episodes} episodes, sigma {agent.sigma():.4f})')
         self.last_checkpoint_step = agent.total_steps
         return agent
 
+    def make_agent(self, obs_dim, act_dim) -> NAFAgent:
+        if self.mode != 'train':
+            raise ConfigError(f'mode {self.mode} needs the checkpoint parameter')
+        agent = NAFAgent(obs_dim, act_dim, self.config, seed=self.seed)
+        self.last_checkpoint_step = agent.total_steps
+        return agent
+
+    def discard(self, s: Stream, why: str):
+        """Drop the stream's partial episode (never reaches the back buffer)."""
+        if self.mode == 'train' and not self.evaluating and self.agent is not None:
+            lost = self.agent.episode_length(s.index)
+            self.agent.discard_episode(s.index)
+            if lost:
+                self.faults['episodes_discarded'] += 1
+                self.faults['steps_discarded'] += lost
+                self.get_logger().warning(
+                    f"discarded the partial episode {s.episode} of '{s.namespace or '/'}' "
+                    f'({lost} steps): {why}')
+        s.obs = None
+
     # --- the lock-step loop ---------------------------------------------------------------
     def on_feedback(self, s: Stream, fb: StepFeedback):
-        s.last_message = time.monotonic()
+        now = time.monotonic()
+        s.last_message = now
+        if s.lost_since is not None:
+            back = now - s.lost_since
+            s.lost_since = None
+            self.faults['recovery_s'].append(round(back, 3))
+            self.get_logger().info(f"simulator '{s.namespace or '/'}' is back "
+                                   f'({back:.2f} s after it was declared gone)')
         if self.agent is None or s.layout is None or self.finished:
             return
-        if fb.episode == s.episode and fb.step <= s.step:
+        obs = from_point(fb.target).astype(np.float32)
+        if fb.episode == s.episode and fb.step == s.step and \
+                (s.target is None or np.array_equal(obs, s.target)):
             # A republished feedback: our excitation was lost, send it again.
-            if fb.step == s.step and s.last_sent is not None:
+            if s.last_sent is not None and (s.last_sent.episode, s.last_sent.step) == \
+                    (fb.episode, fb.step):
                 s.publisher.publish(s.last_sent)
             return
         learning = self.mode == 'train' and not self.evaluating
-        obs = from_point(fb.target).astype(np.float32)
         if fb.step == 0:
-            if s.obs is not None and learning:
-                self.agent.discard_episode(s.index)  # never saw its end (lost or reset)
-            s.episode, s.total_reward = fb.episode, 0.0
-        elif fb.episode != s.episode or fb.step != s.step + 1:
-            return  # a gap (we joined mid-episode): wait for the next step 0
+            # Any step 0 starts an episode: the next one, one after a reset, or episode 0 of
+            # a restarted simulator (whose count starts again at 0).
+            if s.obs is not None:
+                restarted = fb.episode <= s.episode
+                if restarted:
+                    self.faults['simulator_restarts'] += 1
+                self.discard(s, 'the simulator restarted' if restarted
+                             else f'episode {fb.episode} started before its end arrived')
+            s.episode, s.total_reward, s.target = fb.episode, 0.0, obs
+        elif fb.episode != s.episode or fb.step != s.step + 1 or s.obs is None:
+            return  # stale, a gap, or we joined mid-episode: wait for the next step 0
         else:
             s.total_reward += fb.reward
             if learning:
@@ -219,7 +273,8 @@ class NafAgentNode(Node):
         steps = self.agent.total_steps - self.train_clock[1]
         stats = {'steps': steps, 'total_steps': self.agent.total_steps, 'wall_s': wall,
                  'steps_per_s': steps / max(wall, 1e-9), 'simulators': len(self.streams),
-                 'updates': self.agent.updates, 'episodes': self.agent.episodes}
+                 'updates': self.agent.updates, 'episodes': self.agent.episodes,
+                 'faults': self.faults}
         (self.run_dir / 'training.json').write_text(json.dumps(stats, indent=2))
 
     def finish_training(self):
@@ -255,11 +310,18 @@ class NafAgentNode(Node):
         self.published_threshold = threshold
 
     def maybe_checkpoint(self):
-        if self.agent.total_steps - self.last_checkpoint_step >= self.config.checkpoint_interval:
+        interval = self.config.checkpoint_interval
+        if interval and self.agent.total_steps - self.last_checkpoint_step >= interval:
             self.save_checkpoint('latest')
 
     def save_checkpoint(self, name: str) -> pathlib.Path:
         path = self.run_dir / f'checkpoint_{name}.pt'
+        if name == 'latest':
+            # The last good one stays as checkpoint_previous.pt (a hard link, so
+            # checkpoint_latest.pt exists at every moment); the save itself is atomic.
+            if self.latest_is_good:
+                rotate_checkpoint(path, self.run_dir / 'checkpoint_previous.pt')
+            self.latest_is_good = True
         self.agent.save(path)
         self.last_checkpoint_step = self.agent.total_steps
         return path
@@ -282,15 +344,19 @@ class NafAgentNode(Node):
         self.get_logger().info(line)
 
     def check_simulators(self):
+        """A simulator silent for simulator_timeout is gone (killed, hung, network): its
+        partial episode is discarded and its stream state reset, so whatever comes next
+        (the same simulator, or a restarted one counting from episode 0) starts cleanly."""
         now = time.monotonic()
         for s in self.streams:
-            if s.obs is not None and now - s.last_message > self.sim_timeout:
+            if s.lost_since is None and s.episode >= 0 and now - s.last_message > self.sim_timeout:
                 self.get_logger().warning(
                     f"no feedback from '{s.namespace or '/'}' for {self.sim_timeout} s: "
-                    'discarding its partial episode')
-                if self.mode == 'train' and not self.evaluating:
-                    self.agent.discard_episode(s.index)
-                s.obs, s.episode, s.step = None, -1, -1
+                    'simulator considered gone')
+                self.faults['simulator_timeouts'] += 1
+                self.discard(s, 'simulator timeout')
+                s.episode, s.step, s.target, s.last_sent = -1, -1, None, None
+                s.lost_since = now
 
     def shutdown(self):
         if self.agent is not None and self.mode == 'train' and not self.evaluating:
