@@ -7,6 +7,13 @@
 Each run gets a folder (checkpoints, CSV, logs, bags, plots). Traffic is isolated by default:
 a ROS_DOMAIN_ID of its own and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (--network opts out).
 Ctrl-C (or SIGTERM) stops every node cleanly: the agent saves a checkpoint, bags are closed.
+
+Everything is validated before any node starts (environment and its layout, agent config
+with the --set overrides, checkpoint, numbers): a problem gives one line
+`muscle_naf_bringup: error: ...` and exit code 2. A simulator or recorder that dies is
+restarted (--max-restarts times each); the agent notices the simulator's absence, discards
+the partial episode and goes on. Files are written only under the run folder (ROS logs in
+<run>/logs/ros); the exception is the domain-id lock in /tmp/muscle_naf_ros_domains/.
 """
 from __future__ import annotations
 
@@ -37,22 +44,100 @@ def executable(name: str) -> str:
     return str(pathlib.Path(get_package_prefix('muscle_naf'), 'lib', 'muscle_naf', name))
 
 
+class BringupError(Exception):
+    """A problem found before any node started (one line; exit code 2)."""
+
+
 def params_file(env: str) -> pathlib.Path:
     """The sim node's params file for an environment id, or a path given directly."""
     path = pathlib.Path(env if env.endswith('.yaml') else share_dir() / 'config' / f'{env}.yaml')
     if not path.is_file():
         known = sorted(p.stem for p in (share_dir() / 'config').glob('point*.yaml'))
-        raise SystemExit(f'muscle_naf_bringup: no params file for env {env!r} ({path}); '
-                         f'known: {", ".join(known)}')
+        raise BringupError(f'no params file for env {env!r} ({path}); known: {", ".join(known)}')
     return path
+
+
+SIM_OVERRIDES = ('control_period', 'max_episode_steps', 'success_threshold')
+
+
+def check_sim_params(path: pathlib.Path):
+    """The sim params file parses and its layout loads (what muscle_sim_node will do)."""
+    import yaml
+    from muscle_sim_node.layout import LayoutError, load_layout
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as err:
+        raise BringupError(f'{path}: not a readable params file ({type(err).__name__})') from None
+    params = {}
+    if isinstance(data, dict):
+        for section in data.values():
+            if isinstance(section, dict) and isinstance(section.get('ros__parameters'), dict):
+                params.update(section['ros__parameters'])
+    if not params:
+        raise BringupError(f'{path}: no ros__parameters section (a muscle_sim_node params file?)')
+    env = params.get('env', 'point2d_6')
+    if not isinstance(env, str):
+        raise BringupError(f'{path}: env must be a string, got {env!r}')
+    overrides = {}
+    for key in SIM_OVERRIDES:
+        value = params.get(key, 0)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
+            raise BringupError(f'{path}: {key} must be a number >= 0, got {value!r}')
+        if value > 0:
+            overrides[key] = value
+    try:
+        return load_layout(env, **overrides)
+    except LayoutError as err:
+        raise BringupError(f'{path}: {err}') from None
+    except (TypeError, ValueError) as err:
+        raise BringupError(f'{path}: layout {env!r}: {err}') from None
+
+
+def check_args(args):
+    """Numbers in range, files present and usable. Returns (sim params, agent config path,
+    layout). Raises BringupError before anything is started."""
+    def need(cond, text):
+        if not cond:
+            raise BringupError(text)
+    need(args.steps >= 0, f'--steps {args.steps}: must be >= 0')
+    need(args.eval_episodes >= 0, f'--eval-episodes {args.eval_episodes}: must be >= 0')
+    need(1 <= args.num_sims <= 64, f'--num-sims {args.num_sims}: must be in 1..64')
+    need(0 <= args.seed <= 2**31 - 1 - args.num_sims, f'--seed {args.seed}: must be in 0..2^31-65')
+    need(0 <= args.domain_id <= 101, f'--domain-id {args.domain_id}: must be in 1..101 (0: a free one)')
+    need(args.max_restarts >= 0, f'--max-restarts {args.max_restarts}: must be >= 0')
+    need(args.mode == 'train' or args.checkpoint, f'{args.mode} needs --checkpoint')
+    sim_params = params_file(args.env)
+    layout = check_sim_params(sim_params)
+    agent_config = args.agent_config or str(share_dir() / 'config' / 'agent.yaml')
+    need(pathlib.Path(agent_config).is_file(), f'agent config not found: {agent_config}')
+    from naf_agent_node.config import ConfigError, load_agent_config
+    try:
+        load_agent_config(agent_config, args.set)
+    except ConfigError as err:
+        raise BringupError(str(err)) from None
+    if args.checkpoint:
+        from muscle_naf.ros_common import load_checkpoint_with_fallback
+        from naf_agent_node.agent import CheckpointError
+        try:
+            _, used, bad = load_checkpoint_with_fallback(
+                args.checkpoint, fallback=args.mode == 'train', read_only=True,
+                warn=lambda text: print(f'muscle_naf_bringup: warning: {text}'))
+            from naf_agent_node.agent import NAFAgent
+            st = NAFAgent.read_checkpoint(used)
+        except CheckpointError as err:
+            raise BringupError(str(err)) from None
+        need(int(st['act_dim']) == layout.num_muscles,
+             f'{used}: checkpoint is for {st["act_dim"]} muscles, env {layout.name!r} has '
+             f'{layout.num_muscles}')
+    return sim_params, agent_config, layout
 
 
 class Process:
     """A child node; its output goes to <run>/logs/<name>.log and, if echo, to our stdout."""
 
-    def __init__(self, name, argv, env, log_dir: pathlib.Path, echo=False):
-        self.name = name
-        self.log = open(log_dir / f'{name}.log', 'w')
+    def __init__(self, name, argv, env, log_dir: pathlib.Path, echo=False, append=False):
+        self.name, self.argv, self.env, self.log_dir, self.echo = name, argv, env, log_dir, echo
+        self.log = open(log_dir / f'{name}.log', 'a' if append else 'w')
         self.proc = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, bufsize=1,
                                      start_new_session=True)  # Ctrl-C reaches us only: we stop the agent first
@@ -103,32 +188,32 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--network', action='store_true',
                     help='keep the environment\'s ROS_DOMAIN_ID / discovery range (multi-machine)')
     ap.add_argument('--quiet', action='store_true', help='do not echo the agent\'s log')
+    ap.add_argument('--max-restarts', type=int, default=5,
+                    help='restarts of a simulator or recorder that died, each (default 5)')
     return ap
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if args.mode != 'train' and not args.checkpoint:
-        print(f'muscle_naf_bringup: {args.mode} needs --checkpoint', file=sys.stderr)
+    try:
+        sim_params, agent_config, _ = check_args(args)
+        env_name = pathlib.Path(args.env).stem
+        stamp = datetime.datetime.now().strftime('%Y%m%d_%H%M%S')
+        run_dir = pathlib.Path(args.run_dir or f'runs/{args.mode}_{env_name}_{stamp}').resolve()
+        try:
+            (run_dir / 'logs' / 'ros').mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise BringupError(f'cannot create the run folder {run_dir}: {err.strerror}') from None
+    except BringupError as err:
+        print(f'muscle_naf_bringup: error: {err}', file=sys.stderr)
         return 2
-    if args.checkpoint and not pathlib.Path(args.checkpoint).is_file():
-        print(f'muscle_naf_bringup: checkpoint not found: {args.checkpoint}', file=sys.stderr)
-        return 2
-    sim_params = params_file(args.env)
-    agent_config = args.agent_config or str(share_dir() / 'config' / 'agent.yaml')
-    if not pathlib.Path(agent_config).is_file():
-        print(f'muscle_naf_bringup: agent config not found: {agent_config}', file=sys.stderr)
-        return 2
-    env_name = pathlib.Path(args.env).stem
-    stamp = datetime.datetime.now().strftime('%Y%m%d_%H%M%S')
-    run_dir = pathlib.Path(args.run_dir or f'runs/{args.mode}_{env_name}_{stamp}').resolve()
-    (run_dir / 'logs').mkdir(parents=True, exist_ok=True)
 
     if not args.network:
         domain = claim_domain_id(args.domain_id or None)
     else:
         domain = int(os.environ.get('ROS_DOMAIN_ID', '0'))
-    env = dict(os.environ, PYTHONUNBUFFERED='1')
+    # rcl's file logging goes to the run folder, not ~/.ros/log.
+    env = dict(os.environ, PYTHONUNBUFFERED='1', ROS_LOG_DIR=str(run_dir / 'logs' / 'ros'))
     print(f'muscle_naf_bringup: {args.mode} {env_name}, ROS_DOMAIN_ID={domain}'
           f"{'' if args.network else ' (loopback only)'}, run folder {run_dir}")
 
@@ -162,11 +247,22 @@ def main(argv=None) -> int:
         agent = Process('agent', [executable('naf_agent_node'), *agent_ros], env,
                         run_dir / 'logs', echo=not args.quiet)
         procs.append(agent)
+        restarts: dict[str, int] = {}
         while agent.proc.poll() is None:
-            for p in procs:
-                if p is not agent and p.proc.poll() is not None:
-                    raise RuntimeError(f'{p.name} exited with code {p.proc.returncode}; '
-                                       f'see {run_dir / "logs" / (p.name + ".log")}')
+            for k, p in enumerate(procs):
+                if p is agent or p.proc.poll() is None:
+                    continue
+                log = run_dir / 'logs' / (p.name + '.log')
+                if restarts.get(p.name, 0) >= args.max_restarts:
+                    raise RuntimeError(f'{p.name} exited with code {p.proc.returncode} '
+                                       f'({restarts.get(p.name, 0)} restarts already); see {log}')
+                restarts[p.name] = restarts.get(p.name, 0) + 1
+                print(f'muscle_naf_bringup: {p.name} exited with code {p.proc.returncode}; '
+                      f'restarting it ({restarts[p.name]}/{args.max_restarts}), see {log}',
+                      flush=True)
+                p.thread.join(timeout=2)
+                p.log.close()
+                procs[k] = Process(p.name, p.argv, p.env, p.log_dir, p.echo, append=True)
             time.sleep(0.2)
         code = agent.proc.returncode
     except KeyboardInterrupt:

@@ -24,6 +24,7 @@ import math
 import os
 import pathlib
 import tempfile
+import warnings
 from collections import deque
 
 import numpy as np
@@ -37,6 +38,21 @@ CHECKPOINT_VERSION = 1
 
 class NonFiniteError(RuntimeError):
     """A loss, gradient or action became NaN/inf. Raised before anything is applied."""
+
+
+def _load_failure(e: BaseException) -> str:
+    """One line on why torch.load(weights_only=True) refused a file (torch's own message
+    spans lines and suggests weights_only=False, which must not be done for untrusted files)."""
+    text = str(e)
+    if 'WeightsUnpickler error:' in text:
+        detail = text.split('WeightsUnpickler error:', 1)[1].strip().splitlines()[0].strip()
+        detail = detail.split('. Please use')[0].split(' was not an allowed global')[0]
+        return (f'the file holds code or objects other than tensors ({detail[:160]}); '
+                'nothing in it was run')
+    if isinstance(e, EOFError) or 'central directory' in text or 'PytorchStreamReader' in text:
+        return f'truncated or corrupt file ({type(e).__name__})'
+    first = text.strip().splitlines()[0] if text.strip() else ''
+    return f'not a torch checkpoint ({type(e).__name__}: {first[:120]})'
 
 
 class CheckpointError(RuntimeError):
@@ -444,6 +460,9 @@ class NAFAgent:
         diag = (torch.nn.functional.softplus(dpre) if c.l_diag == 'softplus' else torch.exp(dpre)) \
             + c.l_diag_eps
         off = raw[:, n:] if n > 1 else None
+        if c.l_scale != 1.0:
+            diag = diag * c.l_scale
+            off = off * c.l_scale if off is not None else None
         return diag, off
 
     def l_matrix(self, s: torch.Tensor, a: torch.Tensor | None = None) -> torch.Tensor:
@@ -532,11 +551,14 @@ class NAFAgent:
         else:
             ddiag = torch.exp(dpre)
             diag = ddiag + c.l_diag_eps
+        if c.l_scale != 1.0:
+            diag = diag * c.l_scale
+            ddiag = ddiag * c.l_scale
         if not self._unit_bounds:
             a = (a - self._low_t) / self._scale_t
         dl = a - mu
         if n > 1:
-            off = raw_c[:, n:]
+            off = raw_c[:, n:] * c.l_scale if c.l_scale != 1.0 else raw_c[:, n:]
             gi = dl.index_select(1, self._rows)
             yv = torch.addmm(dl * diag, gi * off, self._scatter)
         else:
@@ -565,7 +587,9 @@ class NAFAgent:
         dv = dq.unsqueeze(1)
         if c.v_output_relu:
             dv = dv * (v > 0).unsqueeze(1)
-        parts = [d_mu_pre, dv, d_dpre] + ([d_off.neg_()] if n > 1 else [])
+        if n > 1:
+            d_off = d_off.mul_(-c.l_scale) if c.l_scale != 1.0 else d_off.neg_()
+        parts = [d_mu_pre, dv, d_dpre] + ([d_off] if n > 1 else [])
         dout = torch.cat(parts, 1)
         if c.l_preact_clip > 0:
             dout[:, n + 1:] *= (raw.abs() <= c.l_preact_clip)
@@ -686,11 +710,12 @@ class NAFAgent:
         if not path.is_file():
             raise CheckpointError(f'{path}: no such checkpoint file')
         try:
-            st = torch.load(path, map_location='cpu', weights_only=True)
+            with warnings.catch_warnings():  # e.g. "pickle protocol 4": the error says it all
+                warnings.simplefilter('ignore')
+                st = torch.load(path, map_location='cpu', weights_only=True)
         except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad checkpoint
-            first = str(e).strip().splitlines()[0] if str(e).strip() else ''
             raise CheckpointError(f'{path}: not a loadable NAF checkpoint (refused by the safe '
-                                  f'loader: {type(e).__name__}: {first[:200]})') from None
+                                  f'loader: {_load_failure(e)})') from None
         if not isinstance(st, dict) or st.get('format') != CHECKPOINT_FORMAT:
             raise CheckpointError(f'{path}: not a muscle_naf NAF agent checkpoint')
         if st.get('version') != CHECKPOINT_VERSION:

@@ -46,6 +46,7 @@ class Stream:
     total_reward: float = 0.0
     last_message: float = field(default_factory=time.monotonic)
     lost_since: float | None = None     # monotonic time the simulator was declared gone
+    passive: bool = False               # playing an episode joined mid-way (not learned from)
 
 
 class NafAgentNode(Node):
@@ -112,7 +113,7 @@ class NafAgentNode(Node):
             self.create_subscription(StepFeedback, prefix + 'step_feedback',
                                      lambda m, s=s: self.on_feedback(s, m), STREAM_QOS)
             self.streams.append(s)
-        self.create_timer(1.0, self.check_simulators)
+        self.create_timer(min(1.0, self.sim_timeout / 4), self.check_simulators)
         self.progress_period = declare(self, 'progress_period', 5.0,
                                        'Wall time (s) between progress log lines; 0 disables.',
                                        low=0.0, high=3600.0)
@@ -215,16 +216,33 @@ class NafAgentNode(Node):
                     self.faults['simulator_restarts'] += 1
                 self.discard(s, 'the simulator restarted' if restarted
                              else f'episode {fb.episode} started before its end arrived')
-            s.episode, s.total_reward, s.target = fb.episode, 0.0, obs
-        elif fb.episode != s.episode or fb.step != s.step + 1 or s.obs is None:
-            return  # stale, a gap, or we joined mid-episode: wait for the next step 0
+            s.episode, s.total_reward, s.target, s.passive = fb.episode, 0.0, obs, False
+        elif fb.episode == s.episode and fb.step < s.step:
+            return  # stale
+        elif fb.episode == s.episode and fb.step == s.step + 1 and s.obs is not None:
+            if s.passive:  # an episode joined in the middle: played out, not learned from
+                if fb.terminal or fb.truncated:
+                    s.obs, s.step, s.passive = None, fb.step, False
+                    return
+            else:
+                s.total_reward += fb.reward
+                if learning:
+                    self.agent.observe(s.obs, s.action, fb.reward, obs, bool(fb.terminal),
+                                       s.index)
+                if fb.terminal or fb.truncated:
+                    self.end_episode(s, fb)
+                    return
         else:
-            s.total_reward += fb.reward
-            if learning:
-                self.agent.observe(s.obs, s.action, fb.reward, obs, bool(fb.terminal), s.index)
+            # Joined mid-episode (this agent restarted, or its step 0 was lost) or a gap (an
+            # excitation from elsewhere advanced the sim): the simulator waits for an answer,
+            # so play the episode to its end without learning from it (no half episode in
+            # the replay buffer), then learn again from the next step 0.
+            if s.obs is not None:
+                self.discard(s, f'step {fb.step} of episode {fb.episode} came out of order')
             if fb.terminal or fb.truncated:
-                self.end_episode(s, fb)
+                s.obs, s.episode, s.step = None, fb.episode, fb.step
                 return
+            s.episode, s.target, s.passive = fb.episode, obs, True
         if self.train_clock is None:
             self.train_clock = (time.monotonic(), self.agent.total_steps)
         self.steps_acted += 1

@@ -1,0 +1,318 @@
+"""Issue 7: faults survived by the running stack (real processes, real DDS, real files).
+
+- the simulator SIGKILLed mid-training and restarted (its episode count starts at 0 again);
+- the agent SIGKILLed and resumed from its checkpoint, also from a truncated one;
+- messages lost between agent and simulator (the lossy relay of bench/soak.py);
+- the recorder SIGKILLed inside a bringup run.
+
+Figures (recovery times, steps lost) are printed; run with -s to see them.
+"""
+import json
+import pathlib
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from ros_helpers import ROOT, ros_env, stop, wait_for
+
+CONFIG = ROOT / 'config'
+EPISODE_STEPS = 20
+
+
+def executable(name):
+    from ament_index_python.packages import get_package_prefix
+    return str(pathlib.Path(get_package_prefix('muscle_naf'), 'lib', 'muscle_naf', name))
+
+
+class Node:
+    """A node process whose output goes to a file (read at any time, no pipe to fill)."""
+
+    def __init__(self, argv, log: pathlib.Path):
+        self.log_path = log
+        self.log = open(log, 'a')
+        self.proc = subprocess.Popen(argv, env=ros_env(), stdout=self.log,
+                                     stderr=subprocess.STDOUT, text=True)
+
+    def output(self) -> str:
+        if not self.log.closed:
+            self.log.flush()
+        return self.log_path.read_text()
+
+    def stop(self, sig=signal.SIGINT, timeout=30.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self.log.close()
+        return self.proc.returncode
+
+
+def start_sim(tmp, *extra, name='sim', seed=1):
+    argv = [executable('muscle_sim_node'), '--ros-args', '--params-file',
+            str(CONFIG / 'point2d_6.yaml'), '-p', f'seed:={seed}',
+            '-p', f'max_episode_steps:={EPISODE_STEPS}', '-p', 'feedback_timeout:=0.2', *extra]
+    return Node(argv, tmp / f'{name}.log')
+
+
+def start_agent(run_dir, *extra, name='agent', overrides=('warmup_steps=50',
+                                                          'checkpoint_interval=0')):
+    argv = [executable('naf_agent_node'), '--ros-args', '-p', 'mode:=train',
+            '-p', f'run_dir:={run_dir}', '-p', 'eval_episodes:=0', '-p', 'progress_period:=0.0',
+            '-p', 'simulator_timeout:=1.0', '-p', 'overrides:=' + json.dumps(list(overrides)),
+            *extra]
+    return Node(argv, run_dir.parent / f'{name}.log')
+
+
+def episodes(run_dir):
+    path = run_dir / 'episodes_train.csv'
+    if not path.is_file():
+        return []
+    return [line.split(',') for line in path.read_text().splitlines() if line.count(',') == 7]
+
+
+def log_times(text, pattern):
+    """Wall times (s, from the ROS log stamps) of the log lines matching pattern."""
+    return [float(m.group(1)) for m in
+            re.finditer(r'\[(\d+\.\d+)\] \[naf_agent_node\]: ' + pattern, text)]
+
+
+def buffer_episodes(checkpoint):
+    """The back buffer of a checkpoint cut into episodes: obs = the target, constant
+    within an episode. Returns [(length, ends terminal)]."""
+    from naf_agent_node.agent import NAFAgent
+    st = NAFAgent.read_checkpoint(checkpoint)
+    rows = st['buffer'].numpy()
+    assert st['buffer_size'] == len(rows) < st['buffer'].shape[0] + 1
+    out, start = [], 0
+    for i in range(1, len(rows) + 1):
+        if i == len(rows) or not np.array_equal(rows[i, :3], rows[start, :3]):
+            out.append((i - start, rows[i - 1, 3 + 6 + 1] == 0.0))
+            start = i
+    return out, st
+
+
+def test_simulator_killed_and_restarted_agent_discards_partial_episode_and_resumes(tmp_path):
+    run = tmp_path / 'run'
+    run.mkdir()
+    sim = start_sim(tmp_path)
+    agent = start_agent(run)
+    restarted = None
+    try:
+        wait_for(lambda: len(episodes(run)) >= 4, 90, what='4 training episodes')
+        time.sleep(0.15)  # mid-episode (20-step episodes, each ~0.3 s)
+        t_kill = time.time()
+        sim.proc.kill()
+        sim.stop()
+        time.sleep(1.5)   # longer than the agent's simulator_timeout (1 s)
+        n_before = len(episodes(run))
+        assert agent.proc.poll() is None, agent.output()
+        t_restart = time.time()
+        restarted = start_sim(tmp_path, name='sim_restarted')
+        wait_for(lambda: len(episodes(run)) >= n_before + 3, 90, what='training to resume')
+        t_resumed = time.time()
+        assert agent.proc.poll() is None, agent.output()
+    finally:
+        code = agent.stop()
+        for s in (sim, restarted):
+            if s is not None:
+                s.stop()
+    out = agent.output()
+    assert code == 0 and 'Traceback' not in out, out
+    gone = log_times(out, r"no feedback from '/' for 1.0 s: simulator considered gone")
+    back = log_times(out, r"simulator '/' is back")
+    assert len(gone) == 1 and len(back) == 1, out
+    assert 'discarded the partial episode' in out, out
+    stats = json.loads((run / 'training.json').read_text())
+    faults = stats['faults']
+    assert faults['simulator_timeouts'] == 1 and faults['episodes_discarded'] == 1, faults
+    lost = faults['steps_discarded']
+    assert 0 < lost < EPISODE_STEPS
+    # The restarted simulator counts from episode 0 again: the agent took those episodes.
+    rows = episodes(run)
+    episode_numbers = [int(r[2]) for r in rows]
+    assert episode_numbers[n_before:n_before + 2] == [0, 1], episode_numbers
+    # No half episode in the back buffer: every stored episode is complete (truncated at
+    # EPISODE_STEPS or ending in a terminal transition), and all other steps are there.
+    eps, st = buffer_episodes(run / 'checkpoint_latest.pt')
+    assert all(length == EPISODE_STEPS or terminal for length, terminal in eps), eps
+    assert len(eps) == len(rows) == st['counters']['episodes']
+    running = st['counters']['total_steps'] - lost - st['buffer_size']
+    assert 0 <= running < EPISODE_STEPS  # the episode running at shutdown is not stored
+    detect = gone[0] - t_kill
+    first_step_after = back[0] - t_restart
+    print(f'\nsim SIGKILL: agent declared it gone after {detect:.2f} s (simulator_timeout 1 s); '
+          f'restarted sim back after {first_step_after:.2f} s (process start to first feedback),'
+          f' 3 episodes after {t_resumed - t_restart:.2f} s; {lost} steps discarded')
+
+
+def test_agent_killed_resumes_from_checkpoint_and_survives_a_truncated_one(tmp_path):
+    from naf_agent_node.agent import NAFAgent
+    run = tmp_path / 'run'
+    run.mkdir()
+    interval = 150
+    sim = start_sim(tmp_path)
+    agent = start_agent(run, overrides=('warmup_steps=50', f'checkpoint_interval={interval}'))
+    resumed = None
+    try:
+        wait_for(lambda: (run / 'checkpoint_previous.pt').is_file() and len(episodes(run)) >= 18,
+                 120, what='two periodic checkpoints')
+        agent.proc.kill()
+        agent.stop()
+        last_logged = int(episodes(run)[-1][7])  # agent steps at the last episode's end
+        latest = NAFAgent.load(run / 'checkpoint_latest.pt')
+        previous = NAFAgent.load(run / 'checkpoint_previous.pt')
+        assert previous.total_steps < latest.total_steps
+        # At most one checkpoint interval of learning is lost.
+        assert 0 <= last_logged - latest.total_steps < interval + EPISODE_STEPS
+        # A clean resume continues the counters and the noise schedule.
+        resumed = start_agent(run, '-p', f'checkpoint:={run / "checkpoint_latest.pt"}',
+                              name='agent_resumed',
+                              overrides=('warmup_steps=50', f'checkpoint_interval={interval}'))
+        n = len(episodes(run))
+        wait_for(lambda: len(episodes(run)) >= n + 2, 60, what='resumed training')
+        assert resumed.stop() == 0
+        out = resumed.output()
+        assert f'({latest.total_steps} steps, {latest.episodes} episodes, ' \
+               f'sigma {latest.sigma():.4f})' in out, out
+        new_rows = episodes(run)[n:]
+        assert latest.total_steps < int(new_rows[0][7]) <= latest.total_steps + EPISODE_STEPS
+        again = NAFAgent.load(run / 'checkpoint_latest.pt')
+        assert again.episodes >= latest.episodes + 2 and again.updates > latest.updates
+        # The checkpoint saved at shutdown is truncated (say, the disk filled up): the
+        # agent says so and resumes from checkpoint_previous.pt instead.
+        good = NAFAgent.load(run / 'checkpoint_previous.pt')
+        data = (run / 'checkpoint_latest.pt').read_bytes()
+        (run / 'checkpoint_latest.pt').write_bytes(data[:len(data) // 2])
+        resumed = start_agent(run, '-p', f'checkpoint:={run / "checkpoint_latest.pt"}',
+                              name='agent_after_truncation',
+                              overrides=('warmup_steps=50', f'checkpoint_interval={interval}'))
+        n = len(episodes(run))
+        wait_for(lambda: len(episodes(run)) >= n + 2, 60, what='training after a bad checkpoint')
+        assert resumed.stop() == 0
+        out = resumed.output()
+        assert 'Traceback' not in out
+        assert re.search(r'checkpoint_latest.pt: not a loadable NAF checkpoint .*truncated or '
+                         r'corrupt file.*; using the previous good checkpoint .*'
+                         r'checkpoint_previous.pt', out), out
+        assert f'({good.total_steps} steps, {good.episodes} episodes' in out, out
+        # The bad file was not rotated over the good one.
+        assert NAFAgent.load(run / 'checkpoint_previous.pt').total_steps >= good.total_steps
+        assert NAFAgent.load(run / 'checkpoint_latest.pt').total_steps > good.total_steps
+    finally:
+        for p in (agent, resumed, sim):
+            if p is not None:
+                p.stop()
+    print(f'\nagent SIGKILL: checkpoint at {latest.total_steps} steps, last logged episode end '
+          f'at {last_logged}: {last_logged - latest.total_steps} steps lost '
+          f'(checkpoint_interval {interval})')
+
+
+def test_no_usable_checkpoint_exits_2_with_one_line(tmp_path):
+    run = tmp_path / 'run'
+    run.mkdir()
+    (run / 'checkpoint_latest.pt').write_bytes(b'\x00' * 100)
+    (run / 'checkpoint_previous.pt').write_bytes(b'PK\x03\x04 truncated zip')
+    agent = start_agent(run, '-p', f'checkpoint:={run / "checkpoint_latest.pt"}')
+    code = agent.proc.wait(timeout=60)
+    agent.stop()
+    text = agent.output()
+    assert code == 2 and 'Traceback' not in text, text
+    line = [ln for ln in text.splitlines() if ln.startswith('naf_agent_node: ')]
+    assert len(line) == 1 and 'checkpoint_latest.pt' in line[0] and \
+        'checkpoint_previous.pt' in line[0], text
+
+
+def test_lockstep_training_completes_episodes_with_lost_messages(tmp_path):
+    """10 % of excitations and of feedbacks dropped by a relay between agent and sim."""
+    run = tmp_path / 'run'
+    run.mkdir()
+    sim = start_sim(tmp_path, '-r', 'step_feedback:=step_feedback_raw',
+                    '-r', 'excitation:=excitation_raw')
+    relay = Node([sys.executable, str(ROOT / 'bench' / 'soak.py'), 'relay', '--drop', '0.1',
+                  '--seed', '3'], tmp_path / 'relay.log')
+    agent = start_agent(run, '-p', 'train_steps:=400')
+    try:
+        code = agent.proc.wait(timeout=120)
+    finally:
+        agent.stop()
+        relay.stop()
+        sim.stop()
+    out = agent.output()
+    assert code == 0 and 'Traceback' not in out, out
+    counts = json.loads([ln for ln in relay.output().splitlines()
+                         if ln.startswith('RELAY ')][-1][6:])
+    assert counts['feedback_dropped'] > 10 and counts['excitation_dropped'] > 10, counts
+    rows = episodes(run)
+    assert len(rows) >= 400 // EPISODE_STEPS - 5
+    assert all(int(r[3]) == EPISODE_STEPS or r[6] == '1' for r in rows), rows
+    stats = json.loads((run / 'training.json').read_text())
+    assert stats['total_steps'] >= 400
+    # Only a lost terminal feedback costs an episode (the sim has moved on to the next one).
+    print(f"\n10 % loss: {counts}; {len(rows)} episodes completed, "
+          f"{stats['faults']['episodes_discarded']} discarded "
+          f"({stats['faults']['steps_discarded']} steps), {stats['steps_per_s']:.0f} steps/s")
+
+
+def child_pids(pid):
+    out = []
+    for stat in pathlib.Path('/proc').glob('[0-9]*/stat'):
+        try:
+            fields = stat.read_text().rsplit(')', 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def cmdline(pid):
+    try:
+        return pathlib.Path(f'/proc/{pid}/cmdline').read_bytes().replace(b'\0', b' ').decode()
+    except OSError:
+        return ''
+
+
+def test_recorder_killed_in_a_bringup_run_is_restarted_and_finished_bags_stay_readable(tmp_path):
+    from rosbags.highlevel import AnyReader
+    from muscle_naf.bag_common import build_typestore
+    run = tmp_path / 'run'
+    proc = subprocess.Popen([executable('muscle_naf_bringup'), 'train', '--env', 'point2d_6',
+                             '--steps', '1500', '--eval-episodes', '0', '--run-dir', str(run),
+                             '--quiet', '--set', 'warmup_steps=50'], env=ros_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: len(episodes(run)) >= 3, 120, what='3 episodes')
+        recorder = [p for p in child_pids(proc.pid) if 'episode_recorder' in cmdline(p)]
+        assert len(recorder) == 1
+        finished = len(episodes(run))
+        import os
+        os.kill(recorder[0], signal.SIGKILL)
+        out, _ = proc.communicate(timeout=240)
+    finally:
+        out = stop(proc) if proc.poll() is None else locals().get('out', '')
+    assert proc.returncode == 0, out
+    assert 'recorder0 exited with code -9; restarting it (1/5)' in out, out
+    bags = sorted(p for p in (run / 'bags' / 'env').iterdir() if p.is_dir())
+    readable = {}
+    for bag in bags:
+        if not (bag / 'metadata.yaml').is_file():
+            continue  # the bag open at the kill
+        with AnyReader([bag], default_typestore=build_typestore()) as reader:
+            readable[bag.name] = sum(1 for _ in reader.messages())
+    # Every episode finished before the kill (but the last, possibly still open) is intact.
+    for ep in range(finished - 1):
+        assert readable.get(f'{run.name}_ep{ep:06d}', 0) > 0, (ep, readable)
+    # The restarted recorder records the episodes after it (bags with new names or suffixes).
+    assert len(readable) >= finished + 1, readable
+    report = subprocess.run([executable('bag_report'), str(run / 'bags'), '--out',
+                             str(tmp_path / 'report')], env=ros_env(), capture_output=True,
+                            text=True, timeout=120)
+    assert report.returncode == 0, report.stdout + report.stderr
