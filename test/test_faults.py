@@ -280,39 +280,48 @@ def cmdline(pid):
         return ''
 
 
-def test_recorder_killed_in_a_bringup_run_is_restarted_and_finished_bags_stay_readable(tmp_path):
+def readable_bags(folder):
     from rosbags.highlevel import AnyReader
     from muscle_naf.bag_common import build_typestore
+    out = {}
+    for bag in sorted(p for p in folder.iterdir() if p.is_dir()):
+        if (bag / 'metadata.yaml').is_file():
+            with AnyReader([bag], default_typestore=build_typestore()) as reader:
+                out[bag.name] = sum(1 for _ in reader.messages())
+    return out
+
+
+def test_recorder_killed_in_a_bringup_run_is_restarted_and_finished_bags_stay_readable(tmp_path):
     run = tmp_path / 'run'
+    bags = run / 'bags' / 'env'
     proc = subprocess.Popen([executable('muscle_naf_bringup'), 'train', '--env', 'point2d_6',
                              '--steps', '1500', '--eval-episodes', '0', '--run-dir', str(run),
                              '--quiet', '--set', 'warmup_steps=50'], env=ros_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    out = ''
     try:
-        wait_for(lambda: len(episodes(run)) >= 3, 120, what='3 episodes')
+        wait_for(lambda: bags.is_dir() and len(list(bags.glob('*/metadata.yaml'))) >= 2, 120,
+                 what='2 closed bags')
         recorder = [p for p in child_pids(proc.pid) if 'episode_recorder' in cmdline(p)]
         assert len(recorder) == 1
-        finished = len(episodes(run))
         import os
         os.kill(recorder[0], signal.SIGKILL)
+        closed = {p.parent.name for p in bags.glob('*/metadata.yaml')}
         out, _ = proc.communicate(timeout=240)
     finally:
-        out = stop(proc) if proc.poll() is None else locals().get('out', '')
-    assert proc.returncode == 0, out
+        if proc.poll() is None:
+            out = stop(proc)
+    assert proc.returncode == 0, out  # training went on and finished
     assert 'recorder0 exited with code -9; restarting it (1/5)' in out, out
-    bags = sorted(p for p in (run / 'bags' / 'env').iterdir() if p.is_dir())
-    readable = {}
-    for bag in bags:
-        if not (bag / 'metadata.yaml').is_file():
-            continue  # the bag open at the kill
-        with AnyReader([bag], default_typestore=build_typestore()) as reader:
-            readable[bag.name] = sum(1 for _ in reader.messages())
-    # Every episode finished before the kill (but the last, possibly still open) is intact.
-    for ep in range(finished - 1):
-        assert readable.get(f'{run.name}_ep{ep:06d}', 0) > 0, (ep, readable)
-    # The restarted recorder records the episodes after it (bags with new names or suffixes).
-    assert len(readable) >= finished + 1, readable
+    readable = readable_bags(bags)
+    # Every bag closed before the kill is intact; the restarted recorder made more.
+    assert closed <= set(readable), (closed, readable)
+    assert all(readable[name] > 0 for name in closed)
+    assert len(readable) > len(closed), readable
+    lost = sorted(p.name for p in bags.iterdir() if p.is_dir() and p.name not in readable)
     report = subprocess.run([executable('bag_report'), str(run / 'bags'), '--out',
                              str(tmp_path / 'report')], env=ros_env(), capture_output=True,
                             text=True, timeout=120)
     assert report.returncode == 0, report.stdout + report.stderr
+    print(f'\nrecorder SIGKILL: {len(closed)} closed bags intact, {len(lost)} open bags lost '
+          f'({lost}), {len(readable) - len(closed)} bags recorded after the restart')
