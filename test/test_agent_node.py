@@ -21,10 +21,10 @@ def read_csv_rows(path):
     return [line.split(',') for line in pathlib.Path(path).read_text().splitlines() if line]
 
 
-def random_policy_final_distances(env_id, episodes, seed):
+def random_policy_final_distances(env_id, episodes, seed, **overrides):
     import gymnasium as gym
     import muscle_sim_node.envs  # noqa: F401  (registers the environments)
-    env = gym.make(env_id)
+    env = gym.make(env_id, **overrides)
     env.action_space.seed(seed)
     out = []
     for i in range(episodes):
@@ -114,3 +114,19 @@ def test_recorder_started_by_bringup_captures_the_real_agents_episodes(tmp_path)
         assert seen['step_feedback'] == set(range(steps + 1)), (episode, steps)
         assert seen['excitation'] == set(range(steps)), (episode, steps)
         assert seen['episode_summary'] == 1
+
+
+def test_short_seeded_training_over_dds_beats_random_policy(tmp_path):
+    """The in-process short-run recipe (test_naf_train.py), but through the two nodes over DDS:
+    12k steps, 50-step episodes, OU annealing compressed to the budget."""
+    params = tmp_path / 'point2d_6_short.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    env: point2d_6\n    max_episode_steps: 50\n')
+    res = bringup('train', '--env', str(params), '--steps', '12000', '--eval-episodes', '40',
+                  '--no-record', '--run-dir', str(tmp_path / 'run'), '--seed', '0',
+                  '--set', 'ou_anneal_steps=12000', '--set', 'curriculum=false')
+    assert res.returncode == 0, res.stdout + res.stderr
+    stats = json.loads((tmp_path / 'run' / 'evaluation.json').read_text())
+    assert stats['n'] == 40
+    rnd = random_policy_final_distances('point2d_6', 40, seed=777, max_episode_steps=50)
+    print('NAF over DDS', stats, 'random mean', rnd.mean())
+    assert stats['mean'] < 0.6 * rnd.mean(), (stats['mean'], rnd.mean())
