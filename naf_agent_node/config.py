@@ -39,6 +39,7 @@ class AgentConfig:
     v_output_relu: bool = False      # original code's ReLU on V's output (V >= 0)
     l_diag: str = 'softplus'         # 'softplus' or 'exp' for L's (strictly positive) diagonal
     l_diag_eps: float = 1e-4         # added to the diagonal
+    l_scale: float = 1.0             # L = l_scale * (network's L): prior scale of P = L L^T
     l_preact_clip: float = 0.0       # clamp L's raw outputs to [-c, c] (0 = off): anti-explosion
     # --- learning ---
     lr: float = 0.01
@@ -102,6 +103,7 @@ class AgentConfig:
         need(self.l_input in ('s', 'as'), 'l_input', "must be 's' or 'as'")
         need(self.l_diag in ('softplus', 'exp'), 'l_diag', "must be 'softplus' or 'exp'")
         need(self.l_diag_eps > 0, 'l_diag_eps', 'must be > 0 (strictly positive diagonal)')
+        need(self.l_scale > 0, 'l_scale', 'must be > 0')
         need(self.l_preact_clip >= 0, 'l_preact_clip', 'must be >= 0')
         need(self.lr > 0, 'lr', 'must be > 0')
         need(self.lr_end >= 0, 'lr_end', 'must be >= 0 (0 = constant lr)')
@@ -195,6 +197,8 @@ def _flatten(data: dict, source: str) -> dict:
             raise ConfigError(f'{source}: key {k!r} is not a string')
         if isinstance(v, dict):       # a section
             for k2, v2 in v.items():
+                if not isinstance(k2, str):
+                    raise ConfigError(f'{source}: key {k2!r} in section {k!r} is not a string')
                 if isinstance(v2, dict):
                     raise ConfigError(f'{source}: section {k}.{k2}: only one level of sections')
                 if k2 in flat:
@@ -251,9 +255,11 @@ def load_agent_config(path: str | pathlib.Path | None = None,
     else:
         p = pathlib.Path(path)
     try:
-        text = p.read_text()
+        text = p.read_text(encoding='utf-8')
     except OSError as e:
         raise ConfigError(f'{p}: cannot read config ({e.strerror or e})') from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f'{p}: not UTF-8 text (byte {e.start})') from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:

@@ -145,7 +145,7 @@ def test_config_file_errors(tmp_path):
 
 
 @pytest.mark.parametrize('kw', [dict(), dict(l_input='as', l_diag='exp'), dict(v_output_relu=True),
-                                dict(loss='huber', huber_delta=0.3), dict(l_preact_clip=0.05),
+                                dict(loss='huber', huber_delta=0.3), dict(l_preact_clip=0.05), dict(l_scale=7.0, l_diag='exp'),
                                 dict(hidden_mu=[8, 16], hidden_v=[16, 8], hidden_l=[12, 20])])
 @pytest.mark.parametrize('n', [1, 6])
 def test_manual_gradients_match_autograd(kw, n):

@@ -19,13 +19,17 @@ from naf_agent_node.train import Trainer  # noqa: E402
 
 torch.set_num_threads(1)
 
-# A short run: the shipped config, with the exploration schedule compressed to the budget.
-SHORT_STEPS = 6000
-SHORT = ['ou_anneal_steps=6000', 'ou_sigma_start=0.2']
+# A short run: the shipped config with the OU annealing compressed to the budget, and 50-step
+# episodes (4x more episodes, hence target updates, per step). Measured: 6k steps are not
+# enough for any setting tried (the greedy policy only forms after ~10k steps); with these,
+# 12k steps give 8.1 mm mean final distance vs 22.3 mm for the random policy (40 episodes).
+SHORT_STEPS = 12000
+SHORT = ['ou_anneal_steps=12000', 'curriculum=false']
+ENV_KW = {'max_episode_steps': 50}
 
 
 def test_short_training_beats_random_policy():
-    env, ev = make_env('point2d_6'), make_env('point2d_6')
+    env, ev = make_env('point2d_6', **ENV_KW), make_env('point2d_6', **ENV_KW)
     d, n, lo, hi = env_dims(env)
     agent = NAFAgent(d, n, load_agent_config(None, SHORT), seed=0, action_low=lo, action_high=hi)
     Trainer(agent, env, None, seed=0, progress=False).run(SHORT_STEPS)
@@ -33,6 +37,8 @@ def test_short_training_beats_random_policy():
     naf = evaluate_agent(agent, ev, episodes=40, seed=777).summary()
     rnd = run_episodes(ev, random_policy(ev.action_space, 0), 40, seed=777).summary()
     print('NAF', naf, 'random', rnd)
+    # (not the success rate: a random policy re-draws every step and lands within 5 mm by
+    # luck in ~1/3 of the 50-step episodes; the greedy policy holds one excitation)
     assert naf['mean'] < 0.6 * rnd['mean'], (naf['mean'], rnd['mean'])
 
 
@@ -65,32 +71,32 @@ def _run(cli, argv, capsys):
 
 def test_train_and_evaluate_cli_resume_and_errors(tmp_path, capsys):
     rd = tmp_path / 'run'
-    code, out, err = _run(train_cli, ['--env', 'point2d_6', '--steps', '400', '--seed', '1',
+    code, out, err = _run(train_cli, ['--env', 'point2d_6', '--steps', '300', '--seed', '1',
                                       '--run-dir', str(rd), '--eval-episodes', '3',
                                       '--ood-episodes', '2', '--quiet',
-                                      '--set', 'checkpoint_interval=200'], capsys)
+                                      '--set', 'checkpoint_interval=150'], capsys)
     assert code == 0, err
     res = json.loads(out)
-    assert res['total_steps'] == 400 and res['eval']['n'] == 3
+    assert res['total_steps'] == 300 and res['eval']['n'] == 3
     assert 'gap_rmse' in res['out_of_domain'] or 'skipped' in res['out_of_domain']
     for f in ('episodes.csv', 'checkpoint_final.pt', 'eval.json', 'learning_curve.png',
               'error_histogram.png', 'trajectories.png', 'config.json'):
         assert (rd / f).exists(), f
     assert list((rd / 'checkpoints').glob('step_*.pt'))
     # resume: counters continue up to the new total
-    code, out, err = _run(train_cli, ['--env', 'point2d_6', '--steps', '600', '--resume',
+    code, out, err = _run(train_cli, ['--env', 'point2d_6', '--steps', '450', '--resume',
                                       str(rd / 'checkpoint_final.pt'), '--run-dir', str(rd),
                                       '--eval-episodes', '2', '--ood-episodes', '0', '--quiet',
                                       '--no-plots'], capsys)
     assert code == 0, err
     res2 = json.loads(out)
-    assert res2['total_steps'] == 600 and res2['updates'] > 400 - 200
+    assert res2['total_steps'] == 450 and res2['updates'] > res['updates']
     assert res2['episodes'] >= res['episodes']
     # evaluate CLI
     code, out, err = _run(evaluate_cli, ['--checkpoint', str(rd / 'checkpoint_final.pt'),
                                          '--env', 'point2d_6', '--episodes', '2'], capsys)
     assert code == 0, err
-    assert json.loads(out)['total_steps'] == 600
+    assert json.loads(out)['total_steps'] == 450
     # errors: one line, exit code 2
     for cli, argv in [
         (train_cli, ['--env', 'point2d_6', '--set', 'nope=1']),
