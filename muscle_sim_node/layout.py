@@ -184,9 +184,16 @@ def load_layout(name_or_path, **overrides) -> Layout:
     path = resolve_layout_path(name_or_path)
     source = str(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding='utf-8'))
     except yaml.YAMLError as err:
-        raise LayoutError(source, '<yaml>', f'not valid YAML: {err}') from None
+        mark = getattr(err, 'problem_mark', None)
+        at = f' at line {mark.line + 1}, column {mark.column + 1}' if mark is not None else ''
+        problem = getattr(err, 'problem', None) or type(err).__name__
+        raise LayoutError(source, '<yaml>', f'not valid YAML{at}: {problem}') from None
+    except UnicodeDecodeError as err:
+        raise LayoutError(source, '<file>', f'not UTF-8 text (byte {err.start})') from None
+    except OSError as err:
+        raise LayoutError(source, '<file>', f'cannot read: {err.strerror or err}') from None
     if not isinstance(data, dict):
         raise LayoutError(source, '<top>', 'a layout file must be a mapping')
     bad = set(overrides) - OVERRIDABLE

@@ -200,7 +200,7 @@ def _flatten(data: dict, source: str) -> dict:
                 if not isinstance(k2, str):
                     raise ConfigError(f'{source}: key {k2!r} in section {k!r} is not a string')
                 if isinstance(v2, dict):
-                    raise ConfigError(f'{source}: section {k}.{k2}: only one level of sections')
+                    raise ConfigError(f'{source}: section {k!r}, key {k2!r}: only one level of sections')
                 if k2 in flat:
                     raise ConfigError(f'{source}: key {k2!r} given twice')
                 flat[k2] = v2
