@@ -62,6 +62,13 @@ class SimClient:
         self.spin_until(lambda: len(self.feedback) > after, timeout, f'feedback #{after}')
         return self.feedback[after]
 
+    def wait_step(self, episode: int, step: int, timeout=10.0) -> StepFeedback:
+        """The feedback for (episode, step). Duplicates (republished on a timeout or when
+        another subscriber matches) are fine: the first match is returned."""
+        return self.spin_until(
+            lambda: next((f for f in self.feedback if (f.episode, f.step) == (episode, step)),
+                         None), timeout, f'feedback for episode {episode} step {step}')
+
     def reset(self, target=None, timeout=10.0):
         req = ResetEpisode.Request()
         if target is not None:

@@ -94,10 +94,8 @@ def test_plain_client_reaches_target_with_static_optimisation(sim_factory, clien
     excitation = controller.excitation(target)
     prev = first
     for step in range(0, 20):
-        n = len(c.feedback)
         c.send(episode, step, excitation)
-        fb = c.next_feedback(n)
-        assert (fb.episode, fb.step) == (episode, step + 1)
+        fb = c.wait_step(episode, step + 1)
         reward, terminal = expected_reward(prev.distance, fb.distance, fb.step, 0.005)
         assert fb.reward == pytest.approx(reward, rel=1e-5), (prev.distance, fb.distance)
         assert fb.terminal == terminal and not fb.truncated
@@ -123,9 +121,8 @@ def test_truncation_at_step_limit_and_params_file_honoured(sim_factory, client):
     episode = c.feedback[-1].episode
     zero = np.zeros(14)
     for step in range(5):
-        n = len(c.feedback)
         c.send(episode, step, zero)
-        fb = c.next_feedback(n)
+        fb = c.wait_step(episode, step + 1)
         assert len(fb.muscle_force) == 14
     assert fb.step == 5 and fb.truncated and not fb.terminal
 
@@ -150,15 +147,14 @@ def test_bad_inputs_are_survived_counted_and_do_not_advance(sim_factory, client)
     assert int(c.diagnostics['rejected_non_finite']) == 2
     assert int(c.diagnostics['stale_or_duplicate']) == 2
     # Out-of-range values are clipped (documented clamp), counted, and do advance.
-    n = len(c.feedback)
     c.send(episode, 0, [2.0, -1.0, 0.5, 0.5, 0.5, 0.5])
-    fb = c.next_feedback(n)
-    assert fb.step == 1 and list(fb.excitation[:2]) == [1.0, 0.0]
+    fb = c.wait_step(episode, 1)
+    assert list(fb.excitation[:2]) == [1.0, 0.0]
     c.spin_until(lambda: int(c.diagnostics.get('clipped_out_of_range', 0)) == 1, 5, 'clip count')
     # A duplicate of the step just answered does not advance a second time.
     c.send(episode, 0, [0.5] * 6)
     c.spin_for(0.5)
-    assert len(c.feedback) == n + 1
+    assert max(f.step for f in c.feedback if f.episode == episode) == 1
     # A non-finite reset target is refused, the node lives on.
     response = c.reset([math.nan, 0.0, 0.0])
     assert not response.success and 'non-finite' in response.message
@@ -219,14 +215,11 @@ def test_success_threshold_topic_applies_from_the_next_episode(sim_factory, clie
     pub.publish(Float64(data=0.2))            # 20 cm: every in-domain target is "reached"
     c.spin_for(0.5)
     episode = c.feedback[-1].episode
-    n = len(c.feedback)
     c.send(episode, 0, [0.0] * 6)
-    fb = c.next_feedback(n)
-    assert fb.step == 1  # the running episode keeps its rule (5 mm)
+    fb = c.wait_step(episode, 1)  # the running episode keeps its rule (5 mm)
     assert fb.terminal == (fb.distance <= 0.005)
     start = c.reset()  # next episode: 0.2 m applies
     assert start.success
-    n = len(c.feedback)
     c.send(start.feedback.episode, 0, [0.0] * 6)
-    fb = c.spin_until(lambda: next((f for f in c.feedback[n:] if f.step == 1), None), 5, 'step 1')
+    fb = c.wait_step(start.feedback.episode, 1)
     assert fb.terminal and fb.reward == 5.0

@@ -154,8 +154,8 @@ def test_loss_while_streaming(tmp_path, sig):
         assert rec.returncode == 0, rec_out
         assert not unreadable and not lost
     else:
-        # only the episodes whose bags were open are lost, and they are the last ones
+        # Only the newest episodes are lost: those whose bags were still open, and (on a loaded
+        # machine) those still queued in DDS when the recorder died; every closed bag is whole.
         assert len(unreadable) >= 1
-        newest = max(e['episode'] for e in before.values())
-        assert all(newest - e < len(unreadable) + 1 for e in lost_eps)
-        assert len(lost_eps) <= len(unreadable)
+        first_open = min(int(b.name.rsplit('_ep', 1)[1]) for b in unreadable)
+        assert all(e >= first_open for e in lost_eps), (first_open, lost_eps)

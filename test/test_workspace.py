@@ -122,7 +122,11 @@ rclpy.try_shutdown()
 def test_every_message_type_crosses_processes_intact():
     env = ros_env()
     sub = start_python(SUBSCRIBER, env=env)
-    assert sub.stdout.readline().strip() == 'READY'
+    # Fast DDS may log a shared-memory port warning first (stale /dev/shm locks of killed
+    # processes; it falls back to UDP): skip lines until READY.
+    for line in sub.stdout:
+        if line.strip() == 'READY':
+            break
     pub = start_python(PUBLISHER, env=env)
     try:
         out, _ = sub.communicate(timeout=40)
