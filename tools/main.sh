@@ -9,4 +9,4 @@ bash tools/setup.sh
 # shellcheck disable=SC1091
 source ./env.sh
 export MPLBACKEND=Agg
-exec muscle_naf_bringup train --env point2d_6 --eval-episodes 500 "$@"
+exec muscle_naf_bringup train --env point2d_6 --steps 100000 --eval-episodes 500 "$@"
