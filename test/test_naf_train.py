@@ -74,7 +74,7 @@ def test_train_and_evaluate_cli_resume_and_errors(tmp_path, capsys):
     code, out, err = _run(train_cli, ['--env', 'point2d_6', '--steps', '300', '--seed', '1',
                                       '--run-dir', str(rd), '--eval-episodes', '3',
                                       '--ood-episodes', '2', '--quiet',
-                                      '--set', 'checkpoint_interval=150'], capsys)
+                                      '--set', 'checkpoint_interval=50'], capsys)
     assert code == 0, err
     res = json.loads(out)
     assert res['total_steps'] == 300 and res['eval']['n'] == 3
