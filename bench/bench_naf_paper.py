@@ -1,12 +1,12 @@
 """Benchmark against the paper's table (Abdi et al.: RMSE 1.8/1.5/1.7/2.4 mm after ~100k steps).
 
-    # one run = one algorithm on one env, results as JSON in bench/results/
+    # one run = one algorithm on one env, results as JSON in runs/bench_results/
     .venv/bin/python bench/bench_naf_paper.py --algo naf --env point2d_6 --steps 100000
     .venv/bin/python bench/bench_naf_paper.py --algo sac --env point2d_6 --steps 20000
     .venv/bin/python bench/bench_naf_paper.py --algo td3 --env point2d_6 --steps 20000
     .venv/bin/python bench/bench_naf_paper.py --algo static --env point2d_6
     .venv/bin/python bench/bench_naf_paper.py --algo random --env point2d_6
-    # the table of everything in bench/results/
+    # the table of everything in runs/bench_results/
     .venv/bin/python bench/bench_naf_paper.py --report
 
 NAF uses config/agent.yaml (one hyper-parameter set for all envs; ``--set`` to deviate, which
@@ -30,7 +30,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 PAPER_RMSE_MM = {'point2d_6': 1.8, 'point2d_14': 1.5, 'point2d_24': 1.7, 'point3d_8': 2.4}
-RESULTS = ROOT / 'bench' / 'results'
+RESULTS = ROOT / 'runs' / 'bench_results'   # gitignored; the numbers are in docs/RESULTS.md
 EVAL_SEED = 10_000
 
 
@@ -168,16 +168,18 @@ def report(paths=None):
     rows = []
     for p in sorted(paths or RESULTS.glob('*.json')):
         try:
-            rows.append(json.loads(p.read_text()))
+            r = json.loads(p.read_text())
         except ValueError:
-            pass
+            continue
+        if isinstance(r, dict) and 'final' in r and 'algo' in r:
+            rows.append(r)
     lines = ['| env | algo | steps | RMSE mm | mean mm | p95 mm | success | steps to paper RMSE '
              '| train wall s | steps/s | paper mm | file |', '|' + '---|' * 12]
     for r in rows:
         f = r['final']
         reach = r.get('steps_to_paper')
         lines.append(f"| {r['env']} | {r['algo']}{' ' + r['tag'] if r.get('tag') else ''} | "
-                     f"{r.get('steps', '-')} | {f['rmse']:.2f} | {f['mean']:.2f} | {f['p95']:.2f} | "
+                     f"{r.get('steps') or '-'} | {f['rmse']:.2f} | {f['mean']:.2f} | {f['p95']:.2f} | "
                      f"{f['success_rate']:.3f} | {reach if reach is not None else 'not reached'} | "
                      f"{r.get('train_wall_s', 0):.0f} | {r.get('train_steps_per_s', 0):.0f} | "
                      f"{PAPER_RMSE_MM.get(r['env'], '-')} | {r.get('file', '')} |")

@@ -1,7 +1,7 @@
 """NAF training speed: one gradient update per env step, in-process, one thread.
 
     .venv/bin/python bench/bench_naf_speed.py [--steps 3000] [--envs point2d_6 point2d_24]
-        [--profile] [--out bench/results/speed.json]
+        [--profile] [--out runs/bench_results/speed.json]
 
 Reports, per env:
   - env only: env.step() with random actions (steps/s): the simulator's own ceiling;
