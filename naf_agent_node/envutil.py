@@ -79,8 +79,16 @@ except ImportError:  # pragma: no cover
 
 
 def make_curriculum_env(env_id: str):
-    """Our env with its own success test disabled, wrapped so the trainer can move d_thres."""
+    """An env whose success threshold the trainer can move (d_thres curriculum).
+
+    Envs with their own ``set_success_threshold`` (ours: MuscleEnv) are returned as they are:
+    the env applies the threshold from the next step on. Others that report
+    ``info['distance']`` get our SuccessThresholdWrapper (their own threshold disabled with
+    ``success_threshold=1e-12`` at creation).
+    """
     base = make_env(env_id)
+    if callable(getattr(base.unwrapped, 'set_success_threshold', None)):
+        return base
     thr = get_success_threshold(base)
     layout = getattr(base.unwrapped, 'layout', None)
     omega = float(getattr(layout, 'success_reward', 5.0))

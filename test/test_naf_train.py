@@ -50,14 +50,20 @@ def test_summarize_final_distances():
     assert summarize_final_distances([], 0.1)['n'] == 0
 
 
-def test_curriculum_env_applies_threshold():
-    env = make_curriculum_env('point2d_6')
+@pytest.mark.parametrize('wrapped', [False, True])
+def test_curriculum_env_applies_threshold(wrapped):
+    from naf_agent_node.envutil import SuccessThresholdWrapper, set_success_threshold
+    if wrapped:   # the generic wrapper, for envs without their own setter
+        env = SuccessThresholdWrapper(make_env('point2d_6', success_threshold=1e-12), 0.005, 5.0)
+    else:         # our env applies it itself
+        env = make_curriculum_env('point2d_6')
     assert get_success_threshold(env) == pytest.approx(0.005)
-    env.set_success_threshold(0.5)               # huge: any step succeeds
+    assert set_success_threshold(env, 0.5)       # huge: any step succeeds
+    assert get_success_threshold(env) == pytest.approx(0.5)
     env.reset(seed=0)
     _, r, term, trunc, info = env.step(np.zeros(6, np.float32))
     assert term and info['success'] and r == 5.0
-    env.set_success_threshold(1e-9)              # impossible: never terminal
+    set_success_threshold(env, 1e-9)             # impossible: never terminal
     env.reset(seed=1)
     _, r, term, _, info = env.step(np.zeros(6, np.float32))
     assert not term and not info['success'] and r in (1.0, -1.0)
