@@ -25,6 +25,7 @@ import json
 import os
 import pathlib
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -121,6 +122,30 @@ class Child:
         return self.proc.returncode
 
 
+LOG_LINE = re.compile(r'\[(\d+\.\d+)\] \[naf_agent_node\]: (.*)')
+
+
+def per_kill_figures(agent_log: str, kill_walls: list) -> list:
+    """For each simulator kill, from the agent's log: when the agent noticed (timeout), when
+    feedback came again (the restarted simulator), the partial-episode steps discarded."""
+    lines = [(float(m.group(1)), m.group(2)) for m in LOG_LINE.finditer(agent_log)]
+    out = []
+    for i, kill in enumerate(kill_walls):
+        end = kill_walls[i + 1] if i + 1 < len(kill_walls) else float('inf')
+        mine = [(t, text) for t, text in lines if kill <= t < end]
+        noticed = next((t for t, text in mine if 'simulator considered gone' in text
+                        or 'the simulator restarted' in text), None)
+        back = next((t for t, text in mine if 'is back' in text
+                     or 'the simulator restarted' in text), None)
+        lost = next((int(m.group(1)) for _, text in mine[:4] for m in
+                     [re.search(r'\((\d+) steps\): (simulator timeout|the simulator restarted)',
+                                text)] if m), 0)
+        out.append({'noticed_after_s': None if noticed is None else round(noticed - kill, 2),
+                    'feedback_again_after_s': None if back is None else round(back - kill, 2),
+                    'steps_discarded': lost})
+    return out
+
+
 def sim_argv(args, env_file):
     return [executable('muscle_sim_node'), '--ros-args', '--params-file', str(env_file),
             '-p', f'seed:={args.seed}', '-p', f'feedback_timeout:={args.feedback_timeout}',
@@ -151,7 +176,7 @@ def soak(args) -> int:
     sim = Child('sim', sim_argv(args, env_file), env, logs)
     agent = Child('agent', agent_argv, env, logs)
     t0 = time.monotonic()
-    crashes, kills, rss = [], [], []
+    crashes, kills, kill_walls, rss = [], [], [], []
     next_kill = t0 + args.restart_every
     next_rss = t0 + args.rss_every  # after start-up (imports, torch)
     try:
@@ -170,6 +195,7 @@ def soak(args) -> int:
                 sim.proc.kill()
                 sim.proc.wait()
                 kills.append(round(time.monotonic() - t0, 2))
+                kill_walls.append(time.time())
                 time.sleep(args.down_time)
                 sim = Child('sim', sim_argv(args, env_file), env, logs)
                 next_kill = time.monotonic() + args.restart_every
@@ -194,6 +220,7 @@ def soak(args) -> int:
         if line.startswith('RELAY '):
             relay_counts = json.loads(line[6:])
     faults = stats.get('faults', {})
+    per_kill = per_kill_figures((logs / 'agent.log').read_text(), kill_walls)
     values = [v for _, v in rss if v is not None]
     half = values[len(values) // 2:] or values
     summary = {
@@ -207,8 +234,10 @@ def soak(args) -> int:
         'agent_total_steps': stats.get('total_steps'),
         'steps_per_s': round(stats.get('steps_per_s', 0.0), 1),
         'faults': faults,
-        'steps_lost_per_fault': (round(faults.get('steps_discarded', 0) / max(
-            faults.get('episodes_discarded', 0), 1), 1)),
+        'per_kill': per_kill,
+        'steps_discarded_per_kill': [k['steps_discarded'] for k in per_kill],
+        'episodes_discarded_other': faults.get('episodes_discarded', 0) - sum(
+            1 for k in per_kill if k['steps_discarded']),
         'relay': relay_counts,
         'rss_mib': {'first': values[0] if values else None,
                     'min': min(values) if values else None,
