@@ -89,31 +89,34 @@ def _filled_agent(d, n, backward, lo=0.0, hi=1.0):
 
 
 def time_updates(fn, n=1000, warm=100):
+    """(wall us, process-CPU us) per call. On a shared, overloaded machine the CPU time of
+    this process (time.process_time: excludes time spent descheduled) is the better estimate
+    of what an idle machine does; both are reported."""
     for _ in range(warm):
         fn()
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for _ in range(n):
         fn()
-    return (time.perf_counter() - t) / n * 1e6
+    return (time.perf_counter() - t) / n * 1e6, (time.process_time() - c) / n * 1e6
 
 
 def env_only(env, steps):
     rng = np.random.default_rng(0)
     env.reset(seed=0)
     n = env.action_space.shape[0]
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for _ in range(steps):
         _, _, te, tr, _ = env.step(rng.random(n).astype(np.float32))
         if te or tr:
             env.reset()
-    return steps / (time.perf_counter() - t)
+    return steps / (time.perf_counter() - t), steps / (time.process_time() - c)
 
 
 def train_loop(env, ag, steps):
     """The trainer's inner loop (naf_agent_node.train.Trainer.run without logging)."""
     obs, _ = env.reset(seed=0)
     act, observe, update, step = ag.act, ag.observe, ag.update, env.step
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for _ in range(steps):
         a = act(obs, True)
         obs2, r, term, trunc, info = step(a)
@@ -123,7 +126,7 @@ def train_loop(env, ag, steps):
         if term or trunc:
             ag.end_episode(success=bool(info.get('success')))
             obs, _ = env.reset()
-    return steps / (time.perf_counter() - t)
+    return steps / (time.perf_counter() - t), steps / (time.process_time() - c)
 
 
 def profile_table(fn, n=200, rows=12):
@@ -148,16 +151,18 @@ def main():
         env = make_env(eid)
         d, n, lo, hi = env_dims(env)
         r = {'obs_dim': d, 'act_dim': n}
-        r['env_only_steps_per_s'] = env_only(env, args.steps)
+        r['env_only_steps_per_s'], r['env_only_steps_per_cpu_s'] = env_only(env, args.steps)
         naive = NaiveNAF(d, n)
-        r['update_us_naive'] = time_updates(naive.update)
+        r['update_us_naive'], r['update_cpu_us_naive'] = time_updates(naive.update)
         for bw in ('autograd', 'manual'):
             ag = _filled_agent(d, n, bw, lo, hi)
-            r[f'update_us_{bw}'] = time_updates(ag.update)
-            r[f'act_us_{bw}'] = time_updates(lambda: ag.act(np.zeros(d, np.float32), True))
+            r[f'update_us_{bw}'], r[f'update_cpu_us_{bw}'] = time_updates(ag.update)
+            r[f'act_us_{bw}'], r[f'act_cpu_us_{bw}'] = time_updates(
+                lambda: ag.act(np.zeros(d, np.float32), True))
         ag = NAFAgent(d, n, AgentConfig(), seed=0, action_low=lo, action_high=hi)
         train_loop(env, ag, 300)     # warm-up (no updates yet)
-        r['train_steps_per_s'] = train_loop(env, ag, args.steps)
+        r['train_steps_per_s'], r['train_steps_per_cpu_s'] = train_loop(env, ag, args.steps)
+        r['load_average'] = list(__import__('os').getloadavg())
         r['train_steps'] = args.steps
         results['envs'][eid] = r
         print(eid, json.dumps({k: round(v, 1) if isinstance(v, float) else v for k, v in r.items()}),
