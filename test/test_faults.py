@@ -55,10 +55,11 @@ class Node:
         return self.proc.returncode
 
 
-def start_sim(tmp, *extra, name='sim', seed=1):
+def start_sim(tmp, *extra, name='sim', seed=1, feedback_timeout=0.2):
     argv = [executable('muscle_sim_node'), '--ros-args', '--params-file',
             str(CONFIG / 'point2d_6.yaml'), '-p', f'seed:={seed}',
-            '-p', f'max_episode_steps:={EPISODE_STEPS}', '-p', 'feedback_timeout:=0.2', *extra]
+            '-p', f'max_episode_steps:={EPISODE_STEPS}',
+            '-p', f'feedback_timeout:={feedback_timeout}', *extra]
     return Node(argv, tmp / f'{name}.log')
 
 
@@ -235,7 +236,7 @@ def test_lockstep_training_completes_episodes_with_lost_messages(tmp_path):
     run = tmp_path / 'run'
     run.mkdir()
     sim = start_sim(tmp_path, '-r', 'step_feedback:=step_feedback_raw',
-                    '-r', 'excitation:=excitation_raw')
+                    '-r', 'excitation:=excitation_raw', feedback_timeout=0.08)
     relay = Node([sys.executable, str(ROOT / 'bench' / 'soak.py'), 'relay', '--drop', '0.1',
                   '--seed', '3'], tmp_path / 'relay.log')
     agent = start_agent(run, '-p', 'train_steps:=400')
