@@ -65,7 +65,9 @@ class NafAgentNode(Node):
                              "Simulator namespaces to drive, relative to this node's ('' = same).",
                              array_of=str)
         self.checkpoint = declare(self, 'checkpoint', '',
-                                  'Checkpoint to load (required in evaluate/act mode; resumes in train mode).')
+                                  'Checkpoint to load (required in evaluate/act mode; resumes in '
+                                  'train mode, falling back to checkpoint_previous.pt next to it '
+                                  'if the file is bad).')
         self.run_dir = pathlib.Path(declare(self, 'run_dir', 'runs/latest',
                                             'Folder for checkpoints, CSV logs and evaluation results.'))
         self.train_steps = declare(self, 'train_steps', 0,

@@ -16,7 +16,6 @@ import sys
 import time
 
 import numpy as np
-import pytest
 
 from ros_helpers import ROOT, ros_env, stop, wait_for
 

@@ -13,7 +13,7 @@ import pathlib
 import tempfile
 
 import yaml
-from hypothesis import HealthCheck, assume, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from ros_helpers import ROOT
 
@@ -259,7 +259,6 @@ def test_garbage_bags_exit_2_with_one_line(kind, storage, blob, cut, seed):
             assert code == 2, (module.__name__, kind, out, err)
             lines = [ln for ln in err.splitlines() if ': error: ' in ln]
             assert len(lines) == 1 and 'Traceback' not in err, (module.__name__, kind, err)
-        assume(True)
 
 
 def test_garbage_bag_commands_exit_2_as_processes(tmp_path):
