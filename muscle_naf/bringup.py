@@ -12,7 +12,8 @@ Everything is validated before any node starts (environment and its layout, agen
 with the --set overrides, checkpoint, numbers): a problem gives one line
 `muscle_naf_bringup: error: ...` and exit code 2. A simulator or recorder that dies is
 restarted (--max-restarts times each); the agent notices the simulator's absence, discards
-the partial episode and goes on. Files are written only under the run folder (ROS logs in
+the partial episode and goes on. An agent that dies (not exit 0 or 2) is restarted too, in
+train mode resuming from <run>/checkpoint_latest.pt (or checkpoint_previous.pt). Files are written only under the run folder (ROS logs in
 <run>/logs/ros); the exception is the domain-id lock in /tmp/muscle_naf_ros_domains/.
 """
 from __future__ import annotations
@@ -189,7 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help='keep the environment\'s ROS_DOMAIN_ID / discovery range (multi-machine)')
     ap.add_argument('--quiet', action='store_true', help='do not echo the agent\'s log')
     ap.add_argument('--max-restarts', type=int, default=5,
-                    help='restarts of a simulator or recorder that died, each (default 5)')
+                    help='restarts of a simulator, recorder or agent that died, each (default 5)')
     return ap
 
 
@@ -242,13 +243,35 @@ def main(argv=None) -> int:
                      '-p', 'env_namespaces:=' + json.dumps(namespaces)]
         if args.set:
             agent_ros += ['-p', 'overrides:=' + json.dumps(args.set)]
-        if args.checkpoint:
-            agent_ros += ['-p', f'checkpoint:={pathlib.Path(args.checkpoint).resolve()}']
-        agent = Process('agent', [executable('naf_agent_node'), *agent_ros], env,
-                        run_dir / 'logs', echo=not args.quiet)
+        first_checkpoint = ['-p', f'checkpoint:={pathlib.Path(args.checkpoint).resolve()}'] \
+            if args.checkpoint else []
+        agent = Process('agent', [executable('naf_agent_node'), *agent_ros, *first_checkpoint],
+                        env, run_dir / 'logs', echo=not args.quiet)
         procs.append(agent)
         restarts: dict[str, int] = {}
-        while agent.proc.poll() is None:
+        while True:
+            code = agent.proc.poll()
+            if code is not None:
+                # 0: done; 2: configuration refused (a restart would not help).
+                if code in (0, 2) or restarts.get('agent', 0) >= args.max_restarts:
+                    break
+                restarts['agent'] = restarts.get('agent', 0) + 1
+                resume = first_checkpoint
+                latest = run_dir / 'checkpoint_latest.pt'
+                if args.mode == 'train' and (latest.is_file() or
+                                             (run_dir / 'checkpoint_previous.pt').is_file()):
+                    resume = ['-p', f'checkpoint:={latest}']  # falls back to the previous one
+                print(f'muscle_naf_bringup: agent exited with code {code}; restarting it '
+                      f'({restarts["agent"]}/{args.max_restarts})'
+                      + (f', resuming from {latest}' if resume and resume != first_checkpoint
+                         else ''), flush=True)
+                agent.thread.join(timeout=2)
+                agent.log.close()
+                old_agent = agent
+                agent = Process('agent', [executable('naf_agent_node'), *agent_ros, *resume], env,
+                                run_dir / 'logs', echo=not args.quiet, append=True)
+                procs[procs.index(old_agent)] = agent
+                continue
             for k, p in enumerate(procs):
                 if p is agent or p.proc.poll() is None:
                     continue
@@ -264,7 +287,6 @@ def main(argv=None) -> int:
                 p.log.close()
                 procs[k] = Process(p.name, p.argv, p.env, p.log_dir, p.echo, append=True)
             time.sleep(0.2)
-        code = agent.proc.returncode
     except KeyboardInterrupt:
         print('muscle_naf_bringup: stopping (Ctrl-C)')
         code = 130

@@ -325,3 +325,35 @@ def test_recorder_killed_in_a_bringup_run_is_restarted_and_finished_bags_stay_re
     assert report.returncode == 0, report.stdout + report.stderr
     print(f'\nrecorder SIGKILL: {len(closed)} closed bags intact, {len(lost)} open bags lost '
           f'({lost}), {len(readable) - len(closed)} bags recorded after the restart')
+
+
+def test_agent_killed_in_a_bringup_run_is_restarted_from_its_checkpoint(tmp_path):
+    from naf_agent_node.agent import NAFAgent
+    run = tmp_path / 'run'
+    proc = subprocess.Popen([executable('muscle_naf_bringup'), 'train', '--env', 'point2d_6',
+                             '--steps', '1200', '--eval-episodes', '0', '--run-dir', str(run),
+                             '--quiet', '--no-record', '--set', 'warmup_steps=50',
+                             '--set', 'checkpoint_interval=200'], env=ros_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    out = ''
+    try:
+        wait_for(lambda: (run / 'checkpoint_latest.pt').is_file(), 120, what='a checkpoint')
+        agent = [p for p in child_pids(proc.pid) if 'naf_agent_node' in cmdline(p)]
+        assert len(agent) == 1
+        import os
+        os.kill(agent[0], signal.SIGKILL)
+        saved = NAFAgent.read_checkpoint(run / 'checkpoint_latest.pt')['counters']['total_steps']
+        out, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            out = stop(proc)
+    assert proc.returncode == 0, out
+    assert 'agent exited with code -9; restarting it (1/5), resuming from' in out, out
+    log = (run / 'logs' / 'agent.log').read_text()
+    assert re.search(r'loaded .*checkpoint_latest.pt \((\d+) steps', log), log
+    resumed_at = int(re.search(r'loaded .*checkpoint_latest.pt \((\d+) steps', log).group(1))
+    assert resumed_at >= saved and 'Traceback' not in log
+    stats = json.loads((run / 'training.json').read_text())
+    assert stats['total_steps'] >= 1200 and (run / 'checkpoint_final.pt').is_file()
+    print(f'\nagent SIGKILL in bringup: restarted, resumed at {resumed_at} steps, '
+          f'finished at {stats["total_steps"]}')
