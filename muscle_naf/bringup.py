@@ -133,6 +133,23 @@ def check_args(args):
     return sim_params, agent_config, layout
 
 
+def _parent_death_signal():
+    """preexec_fn: the child gets SIGINT if the bringup dies (even by SIGKILL), so no node
+    outlives it (the agent still saves its checkpoint). Linux prctl(PR_SET_PDEATHSIG)."""
+    try:
+        import ctypes
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+    def set_signal():
+        prctl(1, int(signal.SIGINT), 0, 0, 0)  # PR_SET_PDEATHSIG
+    return set_signal
+
+
+_PDEATHSIG = _parent_death_signal()
+
+
 class Process:
     """A child node; its output goes to <run>/logs/<name>.log and, if echo, to our stdout."""
 
@@ -141,7 +158,8 @@ class Process:
         self.log = open(log_dir / f'{name}.log', 'a' if append else 'w')
         self.proc = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, bufsize=1,
-                                     start_new_session=True)  # Ctrl-C reaches us only: we stop the agent first
+                                     start_new_session=True,  # Ctrl-C reaches us only: we stop the agent first
+                                     preexec_fn=_PDEATHSIG)
         self.lines: list[str] = []
         self.thread = threading.Thread(target=self._pump, args=(echo,), daemon=True)
         self.thread.start()

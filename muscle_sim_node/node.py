@@ -8,6 +8,7 @@ excitation (zero-order hold). See docs/ARCHITECTURE.md for the topics.
 from __future__ import annotations
 
 import math
+import signal
 import time
 
 import numpy as np
@@ -307,6 +308,8 @@ def main(args=None):
         print(f'muscle_sim_node: {err}', flush=True)
         raise SystemExit(2)
     finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)   # a second signal: no traceback
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if node is not None:
             if rclpy.ok():  # after Ctrl-C the context is already shut down
                 node.publish_diagnostics()

@@ -10,6 +10,7 @@ import collections
 import csv
 import json
 import pathlib
+import signal
 import time
 from dataclasses import dataclass, field
 
@@ -403,6 +404,10 @@ def main(args=None):
         print(f'naf_agent_node: {err}', flush=True)
         code = 2
     finally:
+        # A second SIGINT/SIGTERM (an impatient Ctrl-C, or one signal per thread from the
+        # bringup's parent-death signal) must not abort the final checkpoint.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if node is not None:
             node.shutdown()
             node.destroy_node()

@@ -357,3 +357,36 @@ def test_agent_killed_in_a_bringup_run_is_restarted_from_its_checkpoint(tmp_path
     assert stats['total_steps'] >= 1200 and (run / 'checkpoint_final.pt').is_file()
     print(f'\nagent SIGKILL in bringup: restarted, resumed at {resumed_at} steps, '
           f'finished at {stats["total_steps"]}')
+
+
+def test_no_node_outlives_a_killed_bringup(tmp_path):
+    run = tmp_path / 'run'
+    proc = subprocess.Popen([executable('muscle_naf_bringup'), 'train', '--env', 'point2d_6',
+                             '--steps', '100000', '--run-dir', str(run), '--quiet',
+                             '--set', 'warmup_steps=50'], env=ros_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: len(episodes(run)) >= 1, 120, what='an episode')
+        children = child_pids(proc.pid)
+        assert len(children) == 3, children  # recorder, sim, agent
+        proc.kill()
+        proc.wait()
+        import os
+
+        def gone():
+            alive = []
+            for pid in children:
+                try:
+                    os.kill(pid, 0)
+                    state = pathlib.Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[0]
+                    if state != 'Z':
+                        alive.append(pid)
+                except (OSError, IndexError):
+                    pass
+            return not alive
+        wait_for(gone, 30, what='the nodes to stop after the bringup was SIGKILLed')
+    finally:
+        for pid in child_pids(proc.pid) if proc.poll() is None else []:
+            os.kill(pid, signal.SIGKILL)
+    # The agent stopped like on Ctrl-C: it saved its checkpoint.
+    assert (run / 'checkpoint_latest.pt').is_file()
