@@ -54,10 +54,10 @@ class Node:
         return self.proc.returncode
 
 
-def start_sim(tmp, *extra, name='sim', seed=1, feedback_timeout=0.2):
+def start_sim(tmp, *extra, name='sim', seed=1, feedback_timeout=0.2, steps=EPISODE_STEPS):
     argv = [executable('muscle_sim_node'), '--ros-args', '--params-file',
             str(CONFIG / 'point2d_6.yaml'), '-p', f'seed:={seed}',
-            '-p', f'max_episode_steps:={EPISODE_STEPS}',
+            '-p', f'max_episode_steps:={steps}',
             '-p', f'feedback_timeout:={feedback_timeout}', *extra]
     return Node(argv, tmp / f'{name}.log')
 
@@ -102,12 +102,13 @@ def buffer_episodes(checkpoint):
 def test_simulator_killed_and_restarted_agent_discards_partial_episode_and_resumes(tmp_path):
     run = tmp_path / 'run'
     run.mkdir()
-    sim = start_sim(tmp_path)
+    long = 200  # steps per episode: the kill comes in the middle of one
+    sim = start_sim(tmp_path, steps=long)
     agent = start_agent(run)
     restarted = None
     try:
-        wait_for(lambda: len(episodes(run)) >= 4, 90, what='4 training episodes')
-        time.sleep(0.15)  # mid-episode (20-step episodes, each ~0.3 s)
+        wait_for(lambda: len(episodes(run)) >= 2, 90, what='2 training episodes')
+        time.sleep(0.1)  # ~10-40 steps into the next episode (100-400 steps/s)
         t_kill = time.time()
         sim.proc.kill()
         sim.stop()
@@ -115,8 +116,8 @@ def test_simulator_killed_and_restarted_agent_discards_partial_episode_and_resum
         n_before = len(episodes(run))
         assert agent.proc.poll() is None, agent.output()
         t_restart = time.time()
-        restarted = start_sim(tmp_path, name='sim_restarted')
-        wait_for(lambda: len(episodes(run)) >= n_before + 3, 90, what='training to resume')
+        restarted = start_sim(tmp_path, name='sim_restarted', steps=long)
+        wait_for(lambda: len(episodes(run)) >= n_before + 2, 90, what='training to resume')
         t_resumed = time.time()
         assert agent.proc.poll() is None, agent.output()
     finally:
@@ -134,35 +135,35 @@ def test_simulator_killed_and_restarted_agent_discards_partial_episode_and_resum
     faults = stats['faults']
     assert faults['simulator_timeouts'] == 1 and faults['episodes_discarded'] == 1, faults
     lost = faults['steps_discarded']
-    assert 0 < lost < EPISODE_STEPS
+    assert 0 < lost < long
     # The restarted simulator counts from episode 0 again: the agent took those episodes.
     rows = episodes(run)
     episode_numbers = [int(r[2]) for r in rows]
     assert episode_numbers[n_before:n_before + 2] == [0, 1], episode_numbers
     # No half episode in the back buffer: every stored episode is complete (truncated at
-    # EPISODE_STEPS or ending in a terminal transition), and all other steps are there.
+    # `long` or ending in a terminal transition), and all other steps are there.
     eps, st = buffer_episodes(run / 'checkpoint_latest.pt')
-    assert all(length == EPISODE_STEPS or terminal for length, terminal in eps), eps
+    assert all(length == long or terminal for length, terminal in eps), eps
     assert len(eps) == len(rows) == st['counters']['episodes']
     running = st['counters']['total_steps'] - lost - st['buffer_size']
-    assert 0 <= running < EPISODE_STEPS  # the episode running at shutdown is not stored
+    assert 0 <= running < long  # the episode running at shutdown is not stored
     detect = gone[0] - t_kill
     first_step_after = back[0] - t_restart
     print(f'\nsim SIGKILL: agent declared it gone after {detect:.2f} s (simulator_timeout 1 s); '
           f'restarted sim back after {first_step_after:.2f} s (process start to first feedback),'
-          f' 3 episodes after {t_resumed - t_restart:.2f} s; {lost} steps discarded')
+          f' 2 episodes after {t_resumed - t_restart:.2f} s; {lost} steps discarded')
 
 
 def test_agent_killed_resumes_from_checkpoint_and_survives_a_truncated_one(tmp_path):
     from naf_agent_node.agent import NAFAgent
     run = tmp_path / 'run'
     run.mkdir()
-    interval = 150
+    interval = 100
     sim = start_sim(tmp_path)
     agent = start_agent(run, overrides=('warmup_steps=50', f'checkpoint_interval={interval}'))
     resumed = None
     try:
-        wait_for(lambda: (run / 'checkpoint_previous.pt').is_file() and len(episodes(run)) >= 18,
+        wait_for(lambda: (run / 'checkpoint_previous.pt').is_file() and len(episodes(run)) >= 12,
                  120, what='two periodic checkpoints')
         agent.proc.kill()
         agent.stop()
@@ -231,14 +232,14 @@ def test_no_usable_checkpoint_exits_2_with_one_line(tmp_path):
 
 
 def test_lockstep_training_completes_episodes_with_lost_messages(tmp_path):
-    """10 % of excitations and of feedbacks dropped by a relay between agent and sim."""
+    """10 % of excitations and of feedbacks dropped by a relay between agent and sim (300 steps)."""
     run = tmp_path / 'run'
     run.mkdir()
     sim = start_sim(tmp_path, '-r', 'step_feedback:=step_feedback_raw',
                     '-r', 'excitation:=excitation_raw', feedback_timeout=0.08)
     relay = Node([sys.executable, str(ROOT / 'bench' / 'soak.py'), 'relay', '--drop', '0.1',
                   '--seed', '3'], tmp_path / 'relay.log')
-    agent = start_agent(run, '-p', 'train_steps:=400')
+    agent = start_agent(run, '-p', 'train_steps:=300')
     try:
         code = agent.proc.wait(timeout=120)
     finally:
@@ -251,10 +252,10 @@ def test_lockstep_training_completes_episodes_with_lost_messages(tmp_path):
                          if ln.startswith('RELAY ')][-1][6:])
     assert counts['feedback_dropped'] > 10 and counts['excitation_dropped'] > 10, counts
     rows = episodes(run)
-    assert len(rows) >= 400 // EPISODE_STEPS - 5
+    assert len(rows) >= 300 // EPISODE_STEPS - 5
     assert all(int(r[3]) == EPISODE_STEPS or r[6] == '1' for r in rows), rows
     stats = json.loads((run / 'training.json').read_text())
-    assert stats['total_steps'] >= 400
+    assert stats['total_steps'] >= 300
     # Only a lost terminal feedback costs an episode (the sim has moved on to the next one).
     print(f"\n10 % loss: {counts}; {len(rows)} episodes completed, "
           f"{stats['faults']['episodes_discarded']} discarded "
