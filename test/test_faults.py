@@ -296,7 +296,7 @@ def test_recorder_killed_in_a_bringup_run_is_restarted_and_finished_bags_stay_re
     run = tmp_path / 'run'
     bags = run / 'bags' / 'env'
     proc = subprocess.Popen([executable('muscle_naf_bringup'), 'train', '--env', 'point2d_6',
-                             '--steps', '1500', '--eval-episodes', '0', '--run-dir', str(run),
+                             '--steps', '3000', '--eval-episodes', '0', '--run-dir', str(run),
                              '--quiet', '--set', 'warmup_steps=50'], env=ros_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     out = ''
@@ -318,6 +318,8 @@ def test_recorder_killed_in_a_bringup_run_is_restarted_and_finished_bags_stay_re
     # Every bag closed before the kill is intact; the restarted recorder made more.
     assert closed <= set(readable), (closed, readable)
     assert all(readable[name] > 0 for name in closed)
+    log = (run / 'logs' / 'recorder0.log').read_text()
+    assert log.count('recorder stopped') == 1 and 'Traceback' not in log  # the restarted one
     assert len(readable) > len(closed), readable
     lost = sorted(p.name for p in bags.iterdir() if p.is_dir() and p.name not in readable)
     report = subprocess.run([executable('bag_report'), str(run / 'bags'), '--out',

@@ -252,8 +252,11 @@ def test_garbage_bags_exit_2_with_one_line(kind, storage, blob, cut, seed):
             target = bag
         for module, argv in ((bag_report, [str(target), '--out', str(tmp / 'report')]),
                              (bag_replay, [str(target), '--fast', '--delay', '0'])):
-            if module is bag_replay and kind == 'flipped':
-                continue  # a readable bag would really be replayed (needs ROS); see below
+            if module is bag_replay and kind in ('flipped', 'truncated'):
+                # The bag may still be readable (sqlite3 tolerates a lost tail, a flipped bit
+                # may hit payload bytes): replay would then really publish. Report refuses
+                # these bags anyway (no episode data), readable or not.
+                continue
             code, out, err = run_main(module, argv)
             # A bag of std_msgs/String holds no episode data: report refuses it too (2).
             assert code == 2, (module.__name__, kind, out, err)
