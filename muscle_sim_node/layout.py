@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .muscles import LINEAR, MODELS, PARAM_DEFAULTS, MuscleParams
+from .muscles import LINEAR, MODELS, PARAM_DEFAULTS, MuscleParams, _frozen
 
 LAYOUT_DIR_ENV = 'MUSCLE_NAF_LAYOUT_PATH'
 PAPER_ENVS = ('point2d_6', 'point2d_14', 'point2d_24', 'point3d_8')
@@ -73,12 +73,6 @@ class LayoutError(ValueError):
     def __init__(self, source: str, field_name: str, problem: str):
         self.source, self.field, self.problem = source, field_name, problem
         super().__init__(f'{source}: field {field_name!r}: {problem}')
-
-
-def _frozen(a) -> np.ndarray:
-    a = np.array(a, dtype=np.float64)
-    a.setflags(write=False)
-    return a
 
 
 @dataclass(frozen=True, eq=False)

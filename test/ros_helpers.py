@@ -10,6 +10,9 @@ import subprocess
 import sys
 import time
 
+import pytest
+
+from muscle_naf.bringup import executable  # noqa: F401  (re-exported: resolves like ros2 run)
 from muscle_naf.isolation import claim_domain_id  # noqa: F401  (re-exported)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -55,3 +58,14 @@ def wait_for(predicate, timeout: float, interval: float = 0.05, what: str = 'con
             return value
         time.sleep(interval)
     raise AssertionError(f'timed out after {timeout} s waiting for {what}')
+
+
+@pytest.fixture(scope='module', autouse=True)
+def ros_context():
+    """rclpy in the test process itself, on this process's domain; a module that imports
+    this fixture gets it for all its tests."""
+    import rclpy
+    ros_env()  # claims this process's ROS_DOMAIN_ID before rclpy.init reads it
+    rclpy.init()
+    yield
+    rclpy.try_shutdown()

@@ -7,13 +7,11 @@ import subprocess
 import numpy as np
 import pytest
 
-from ros_helpers import ros_env, stop, wait_for
+from ros_helpers import executable, ros_env, stop, wait_for
 
 
 def bringup(*args, timeout=600):
-    from ament_index_python.packages import get_package_prefix
-    exe = pathlib.Path(get_package_prefix('muscle_naf'), 'lib', 'muscle_naf', 'muscle_naf_bringup')
-    return subprocess.run([str(exe), *args, '--quiet'], env=ros_env(), capture_output=True,
+    return subprocess.run([executable('muscle_naf_bringup'), *args, '--quiet'], env=ros_env(), capture_output=True,
                           text=True, timeout=timeout)
 
 
@@ -69,10 +67,8 @@ def test_evaluate_mode_loads_checkpoint_and_reports(two_sim_run, tmp_path):
 
 
 def test_bringup_ctrl_c_saves_a_checkpoint(tmp_path):
-    from ament_index_python.packages import get_package_prefix
     from naf_agent_node.agent import NAFAgent
-    exe = pathlib.Path(get_package_prefix('muscle_naf'), 'lib', 'muscle_naf', 'muscle_naf_bringup')
-    proc = subprocess.Popen([str(exe), 'train', '--env', 'point2d_6', '--steps', '1000000',
+    proc = subprocess.Popen([executable('muscle_naf_bringup'), 'train', '--env', 'point2d_6', '--steps', '1000000',
                              '--no-record', '--run-dir', str(tmp_path)], env=ros_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:

@@ -1,24 +1,16 @@
 """Issue 5: the simulation node and the agent node over real DDS, as separate processes."""
 import json
 import math
-import pathlib
 import signal
 import subprocess
 
 import numpy as np
 import pytest
-import rclpy
 
-from ros_helpers import ROOT, ros_env, stop
+from ros_helpers import ROOT, executable, ros_context, ros_env, stop  # noqa: F401 (fixture)
 from sim_client import SimClient
 
 CONFIG = ROOT / 'config'
-
-
-def executable(name):
-    """Resolved the way `ros2 run muscle_naf <name>` does it."""
-    from ament_index_python.packages import get_package_prefix
-    return str(pathlib.Path(get_package_prefix('muscle_naf'), 'lib', 'muscle_naf', name))
 
 
 def start_node(name, *ros_args, namespace=''):
@@ -28,13 +20,6 @@ def start_node(name, *ros_args, namespace=''):
     return subprocess.Popen(argv, env=ros_env(), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
 
-
-@pytest.fixture(scope='module', autouse=True)
-def ros_context():
-    ros_env()  # claims this process's ROS_DOMAIN_ID before rclpy.init reads it
-    rclpy.init()
-    yield
-    rclpy.try_shutdown()
 
 
 @pytest.fixture

@@ -6,32 +6,19 @@ message, each in the bag of its episode; the sim starts the next episode right a
 last step, so this also checks the attribution of poses/markers at episode boundaries.
 """
 import collections
-import pathlib
 import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
-import rclpy
 
-from ros_helpers import ROOT, ros_env, start_python, stop
+from ros_helpers import (ROOT, executable, ros_context, ros_env, start_python,  # noqa: F401
+                         stop)
 from test_recorder_common import bag_dirs, read_anyreader, read_mcap, recorder_args
 
 EPISODES, STEPS = 3, 5
 
-
-def executable(name):
-    from ament_index_python.packages import get_package_prefix
-    return str(pathlib.Path(get_package_prefix('muscle_naf'), 'lib', 'muscle_naf', name))
-
-
-@pytest.fixture(scope='module', autouse=True)
-def ros_context():
-    ros_env()  # claims this process's ROS_DOMAIN_ID before rclpy.init reads it
-    rclpy.init()
-    yield
-    rclpy.try_shutdown()
 
 
 def stamp_key(header):

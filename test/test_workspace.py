@@ -6,7 +6,7 @@ import subprocess
 
 import pytest
 
-from ros_helpers import ROOT, ros_env, start_python, stop
+from ros_helpers import ROOT, executable, ros_env, start_python, stop
 
 EXECUTABLES = ['muscle_sim_node', 'naf_agent_node', 'episode_recorder', 'muscle_naf_bringup']
 
@@ -22,10 +22,9 @@ def test_ament_index_marker(package):
     assert any(m.is_file() for m in markers), f'no ament index marker for {package} in {markers}'
 
 
-def resolve_like_ros2run(executable: str) -> pathlib.Path:
-    """What `ros2 run muscle_naf <executable>` executes (ros2run.api.get_executable_path)."""
-    from ament_index_python.packages import get_package_prefix
-    return pathlib.Path(get_package_prefix('muscle_naf'), 'lib', 'muscle_naf', executable)
+def resolve_like_ros2run(name: str) -> pathlib.Path:
+    """What `ros2 run muscle_naf <name>` executes (ros2run.api.get_executable_path)."""
+    return pathlib.Path(executable(name))
 
 
 @pytest.mark.parametrize('executable', EXECUTABLES)
