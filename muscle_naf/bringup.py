@@ -258,7 +258,8 @@ def main(argv=None) -> int:
                      '-p', f'run_dir:={run_dir}', '-p', f'seed:={args.seed}',
                      '-p', f'train_steps:={args.steps}',
                      '-p', f'eval_episodes:={args.eval_episodes}',
-                     '-p', 'env_namespaces:=' + json.dumps(namespaces)]
+                     '-p', 'env_namespaces:=' + json.dumps(namespaces),
+                     '-p', f'excitation_subscribers:={1 if args.no_record else 2}']
         if args.set:
             agent_ros += ['-p', 'overrides:=' + json.dumps(args.set)]
         first_checkpoint = ['-p', f'checkpoint:={pathlib.Path(args.checkpoint).resolve()}'] \

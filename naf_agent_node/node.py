@@ -117,6 +117,12 @@ class NafAgentNode(Node):
                                      lambda m, s=s: self.on_feedback(s, m), STREAM_QOS)
             self.streams.append(s)
         self.create_timer(min(1.0, self.sim_timeout / 4), self.check_simulators)
+        self.excitation_subscribers = declare(
+            self, 'excitation_subscribers', 1,
+            'Subscribers of each excitation topic (the simulator + recorders) to wait for, at '
+            'most 10 s after start-up, before the first answer: a recorder started with the '
+            'stack then has the first episode complete.', low=0, high=100)
+        self.started = time.monotonic()
         self.progress_period = declare(self, 'progress_period', 5.0,
                                        'Wall time (s) between progress log lines; 0 disables.',
                                        low=0.0, high=3600.0)
@@ -201,6 +207,9 @@ class NafAgentNode(Node):
                                    f'({back:.2f} s after it was declared gone)')
         if self.agent is None or s.layout is None or self.finished:
             return
+        if s.episode < 0 and now - self.started < 10.0 and \
+                s.publisher.get_subscription_count() < self.excitation_subscribers:
+            return  # not everyone listens yet; the simulator republishes the feedback
         obs = from_point(fb.target).astype(np.float32)
         if fb.episode == s.episode and fb.step == s.step and \
                 (s.target is None or np.array_equal(obs, s.target)):
