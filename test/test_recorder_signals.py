@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from ros_helpers import claim_domain_id, start_python, stop
+from ros_helpers import wait_for, claim_domain_id, start_python, stop
 from test_recorder_common import (bag_dirs, check_fields, fake_args, load_log,
                                   read_anyreader, read_mcap, recorder_args, wait_status)
 
@@ -31,7 +31,11 @@ def paused_run(tmp_path, sig, storage='mcap'):
                                    wait_subscribers=30, gap=0.05))
     paused = wait_status(status, 'PAUSED', timeout=60)
     if sig == signal.SIGKILL:
-        time.sleep(0.6)  # the finished episodes' bags close 0.1 s after the next one starts
+        # The finished episodes' bags close shortly after the next episode starts; on a loaded
+        # machine that can take a while, so wait for it (what is tested is that a SIGKILL then
+        # leaves them readable).
+        wait_for(lambda: all((out / f'sig_ep{e:06d}' / 'metadata.yaml').exists() for e in (0, 1)),
+                 30, what='the finished episodes\' bags to close')
     rec_out = stop(rec, sig)
     stop(stack)
     return out, paused, rec, rec_out
