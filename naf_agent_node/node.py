@@ -17,12 +17,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import rclpy
 from rclpy.executors import ExternalShutdownException
+from rclpy.signals import SignalHandlerOptions
 from rclpy.node import Node
 from std_msgs.msg import Float64
 
 from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS, declare, from_point,
                                    load_checkpoint_with_fallback, make_executor,
-                                   rotate_checkpoint, sigterm_as_keyboard_interrupt)
+                                   rotate_checkpoint)
 from muscle_naf_msgs.msg import EpisodeSummary, MuscleExcitation, MuscleLayout, StepFeedback
 from naf_agent_node.agent import CheckpointError, NAFAgent
 from naf_agent_node.config import ConfigError, load_agent_config
@@ -397,15 +398,19 @@ class NafAgentNode(Node):
 
 
 def main(args=None):
-    sigterm_as_keyboard_interrupt()
-    rclpy.init(args=args)
+    # SIGINT/SIGTERM only set a flag, checked between spins: an exception raised inside the
+    # C++ EventsExecutor surfaced as a pybind11 RuntimeError (exit 1, traceback) in CI.
+    stop_requested = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, frame: stop_requested.append(signum))
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     code = 0
     try:
         node = NafAgentNode()
         executor = make_executor(node.executor_kind)
         executor.add_node(node)
-        while rclpy.ok() and not node.finished:
+        while rclpy.ok() and not node.finished and not stop_requested:
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
