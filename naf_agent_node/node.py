@@ -49,6 +49,7 @@ class Stream:
     last_message: float = field(default_factory=time.monotonic)
     lost_since: float | None = None     # monotonic time the simulator was declared gone
     passive: bool = False               # playing an episode joined mid-way (not learned from)
+    skip_eval_episode: bool = False     # the episode running when evaluation began (old d_thres)
 
 
 class NafAgentNode(Node):
@@ -288,7 +289,9 @@ class NafAgentNode(Node):
                                    f'{fb.distance:.6f}', int(fb.terminal), self.agent.total_steps])
         self.episode_log.flush()  # once per episode: a killed run keeps its log
         self.recent.append((float(fb.distance), bool(fb.terminal)))
-        if self.evaluating:
+        if self.evaluating and s.skip_eval_episode:
+            s.skip_eval_episode = False
+        elif self.evaluating:
             self.eval_distances.append(float(fb.distance))
             self.eval_successes.append(bool(fb.terminal))
             if len(self.eval_distances) >= self.eval_episodes:
@@ -313,9 +316,17 @@ class NafAgentNode(Node):
         path = self.save_checkpoint('final')
         self.get_logger().info(f'training done at {self.agent.total_steps} steps; saved {path}')
         if self.eval_episodes > 0:
-            # The simulators have already started their next episodes: those are evaluated.
+            # Evaluate with the layout's own d_thres, as the in-process evaluation does: undo
+            # the curriculum, and do not count the episode each simulator has already started
+            # with the old threshold (the new one applies from the next episode on).
             self.evaluating = True
             self.recent.clear()
+            if self.published_threshold is not None:
+                for s in self.streams:
+                    if s.layout is not None:
+                        s.threshold_publisher.publish(
+                            Float64(data=float(s.layout.success_threshold)))
+                        s.skip_eval_episode = True
         else:
             self.finished = True
 

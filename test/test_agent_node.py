@@ -50,9 +50,10 @@ def test_two_simulators_in_two_namespaces_feed_one_agent(two_sim_run):
     rows = read_csv_rows(two_sim_run / 'episodes_train.csv')
     namespaces = {r[1] for r in rows}
     assert namespaces == {'env_0', 'env_1'}, namespaces
-    # Both simulators contributed a real share of the steps.
+    # Both simulators contributed a real share of the steps (not half each: one simulator
+    # process may come up a second or two after the other on a loaded machine).
     steps = {ns: sum(int(r[3]) for r in rows if r[1] == ns) for ns in namespaces}
-    assert min(steps.values()) > 0.25 * sum(steps.values()), steps
+    assert min(steps.values()) > 0.1 * sum(steps.values()), steps
     assert (two_sim_run / 'checkpoint_final.pt').is_file()
 
 
@@ -126,3 +127,20 @@ def test_short_seeded_training_over_dds_beats_random_policy(tmp_path):
     rnd = random_policy_final_distances('point2d_6', 40, seed=777, max_episode_steps=50)
     print('NAF over DDS', stats, 'random mean', rnd.mean())
     assert stats['mean'] < 0.6 * rnd.mean(), (stats['mean'], rnd.mean())
+
+
+def test_evaluation_after_training_uses_the_layouts_threshold(tmp_path):
+    """The d_thres curriculum (here started at 20 mm) is undone for the evaluation: the
+    episode already running with the old threshold is not counted, the others end at 5 mm."""
+    res = bringup('train', '--env', 'point2d_6', '--steps', '400', '--eval-episodes', '3',
+                  '--no-record', '--run-dir', str(tmp_path), '--seed', '2',
+                  '--set', 'curriculum=true', '--set', 'curriculum_initial_threshold=0.02')
+    assert res.returncode == 0, res.stdout + res.stderr
+    rows = read_csv_rows(tmp_path / 'episodes_train.csv')
+    train = [r for r in rows if r[0] == 'train']
+    evaluate = [r for r in rows if r[0] == 'evaluate']
+    assert json.loads((tmp_path / 'evaluation.json').read_text())['n'] == 3
+    assert len(evaluate) == 4  # one skipped: it started before the threshold was restored
+    # Training episodes succeeded at up to 20 mm; counted evaluation episodes only at 5 mm.
+    assert any(int(r[6]) and 0.005 < float(r[5]) <= 0.02 for r in train), train
+    assert all(float(r[5]) <= 0.005 for r in evaluate[1:] if int(r[6])), evaluate
