@@ -50,15 +50,14 @@ def run_naf(args, env, eval_env):
     import torch
     from naf_agent_node.agent import NAFAgent
     from naf_agent_node.config import load_agent_config
-    from naf_agent_node.envutil import env_dims, make_curriculum_env
+    from naf_agent_node.envutil import make_curriculum_env
     from naf_agent_node.evaluation import agent_policy
     from naf_agent_node.train import Trainer
     cfg = load_agent_config(args.config, args.set)
     torch.set_num_threads(cfg.num_threads)
     if cfg.curriculum:
         env = make_curriculum_env(args.env)
-    d, n, lo, hi = env_dims(eval_env)
-    agent = NAFAgent(d, n, cfg, seed=args.seed, action_low=lo, action_high=hi)
+    agent = NAFAgent.for_env(eval_env, cfg, seed=args.seed)
     run_dir = pathlib.Path(args.run_dir) if args.run_dir else None
     if run_dir:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -105,12 +104,17 @@ def run_sb3(args, env, eval_env):
             info['episode_index'] = info.pop('episode', None)
             return o, r, te, tr, info
 
-    model = algo('MlpPolicy', _InfoRename(env), seed=args.seed, verbose=0, device='cpu', **kw)
+    # Same observations as NAF sees: the box mapped to [-1, 1] (NAF does this inside the
+    # agent, obs_normalize; raw targets in metres are |s| <= 0.05 and starve any MLP).
+    lo, hi = env.observation_space.low, env.observation_space.high
+    centre, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
+    train_env = gym.wrappers.RescaleObservation(_InfoRename(env), -1.0, 1.0)
+    model = algo('MlpPolicy', train_env, seed=args.seed, verbose=0, device='cpu', **kw)
     curve = []
     state = {'train_wall': 0.0, 't0': None}
 
     def policy(obs):
-        return model.predict(obs, deterministic=True)[0]
+        return model.predict((np.asarray(obs) - centre) / half, deterministic=True)[0]
 
     class Cb(BaseCallback):
         def _on_step(self):
@@ -132,8 +136,8 @@ def run_sb3(args, env, eval_env):
     return {'sb3_version': sb3.__version__, 'curve': curve, 'final': final,
             'train_wall_s': state['train_wall'],
             'train_steps_per_s': args.steps / max(state['train_wall'], 1e-9),
-            'hyper_parameters': 'SB3 defaults' + (', N(0, 0.1) action noise' if args.algo == 'td3'
-                                                  else '')}
+            'hyper_parameters': 'SB3 defaults, observations rescaled to [-1, 1]'
+            + (', N(0, 0.1) action noise' if args.algo == 'td3' else '')}
 
 
 def run_static(args, env, eval_env):

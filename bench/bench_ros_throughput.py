@@ -27,7 +27,7 @@ def in_process(env_id: str, steps: int, seed: int) -> float:
     from naf_agent_node.agent import NAFAgent
     from naf_agent_node.config import load_agent_config
     env = gym.make(env_id)
-    agent = NAFAgent(3, env.action_space.shape[0], load_agent_config(), seed=seed)
+    agent = NAFAgent.for_env(env.unwrapped, load_agent_config(), seed=seed)
     obs, _ = env.reset(seed=seed)
     t0 = time.perf_counter()
     for _ in range(steps):

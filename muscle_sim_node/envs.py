@@ -24,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .layout import PAPER_ENVS, Layout, load_layout
+from .layout import PAPER_ENVS, Layout, load_layout, observation_box
 from .task import MuscleTask
 
 
@@ -40,13 +40,8 @@ class MuscleEnv(gym.Env):
         self.task = MuscleTask(lay)
         self.layout = lay
         n = lay.num_muscles
-        lo = lay.anchors.min(axis=0)
-        hi = lay.anchors.max(axis=0)
-        if lay.dimension == 2:   # y is always 0; a non-degenerate range keeps normalising safe
-            half = 0.5 * float(np.max(hi - lo))
-            lo[1], hi[1] = -half, half
-        self.observation_space = spaces.Box(lo.astype(np.float32), hi.astype(np.float32),
-                                            dtype=np.float32)
+        lo, hi = observation_box(lay.anchors, lay.dimension)
+        self.observation_space = spaces.Box(lo, hi, dtype=np.float32)
         self.action_space = spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32)
         self._first_episode = None
 

@@ -67,6 +67,19 @@ OVERRIDABLE = {'control_period', 'max_episode_steps', 'success_threshold', 'succ
 NAME_RE = re.compile(r'^[a-z][a-z0-9_]*$')
 
 
+def observation_box(anchors, dimension: int):
+    """Bounds (low, high), float32 (3,) m, of the target observation: the anchors' bounding
+    box (the motion domain lies inside the anchors' convex hull). In 2D, y is always 0 and its
+    range is set to [-h, h] (h: half the box's largest side) so that scaling observations by
+    the box never divides by zero. One definition for the Gymnasium env and the agent node."""
+    a = np.asarray(anchors, dtype=np.float64).reshape(-1, 3)
+    lo, hi = a.min(axis=0), a.max(axis=0)
+    if int(dimension) == 2:
+        half = 0.5 * float(np.max(hi - lo))
+        lo[1], hi[1] = -half, half
+    return lo.astype(np.float32), hi.astype(np.float32)
+
+
 class LayoutError(ValueError):
     """A layout file that cannot be used; the message names the file and the field."""
 

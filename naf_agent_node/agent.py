@@ -197,7 +197,7 @@ class NAFAgent:
     """NAF learner. See module docstring; the public API is the issue-4 contract."""
 
     def __init__(self, obs_dim: int, act_dim: int, config: AgentConfig | None = None,
-                 seed: int = 0, action_low=0.0, action_high=1.0):
+                 seed: int = 0, action_low=0.0, action_high=1.0, obs_low=None, obs_high=None):
         cfg = (config or AgentConfig()).validate()
         self.config = cfg
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
@@ -215,6 +215,7 @@ class NAFAgent:
         self._scale_t = torch.from_numpy(high - low)
         self._low_t = torch.from_numpy(low.copy())
         self._unit_bounds = bool(np.all(low == 0.0) and np.all(high == 1.0))
+        self._set_obs_bounds(obs_low, obs_high)
 
         torch.manual_seed(self.seed)
         self.net = FusedNAFNet(d, n, cfg)
@@ -248,7 +249,38 @@ class NAFAgent:
         self.curriculum = ThresholdCurriculum(cfg)
         self._refresh_views()
 
+    @classmethod
+    def for_env(cls, env, config: AgentConfig | None = None, seed: int = 0) -> 'NAFAgent':
+        """An agent sized for a Gymnasium env with 1-D Box spaces (bounds taken from them)."""
+        obs, act = env.observation_space, env.action_space
+        return cls(int(obs.shape[0]), int(act.shape[0]), config, seed=seed,
+                   action_low=act.low, action_high=act.high, obs_low=obs.low, obs_high=obs.high)
+
     # -------------------------------------------------------------- helpers
+    def _set_obs_bounds(self, obs_low, obs_high):
+        """Observation scaling z = (s - centre) / half_range, so that the box [low, high]
+        maps to [-1, 1]. Why: our observations are in metres (|s| <= 0.05), and such tiny
+        inputs leave a default-initialised ReLU net nearly constant in s; normalising made
+        learning much faster and more precise (docs/RESULTS.md). Dimensions without finite,
+        distinct bounds (and every dimension when obs_normalize is off) pass unchanged."""
+        d = self.obs_dim
+        centre, half = np.zeros(d, np.float64), np.ones(d, np.float64)
+        self.obs_low = self.obs_high = None
+        if obs_low is not None and obs_high is not None:
+            lo = np.broadcast_to(np.asarray(obs_low, dtype=np.float64), (d,)).copy()
+            hi = np.broadcast_to(np.asarray(obs_high, dtype=np.float64), (d,)).copy()
+            self.obs_low, self.obs_high = lo.astype(np.float32), hi.astype(np.float32)
+            if self.config.obs_normalize:
+                ok = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
+                centre[ok] = 0.5 * (lo[ok] + hi[ok])
+                half[ok] = 0.5 * (hi[ok] - lo[ok])
+        self._obs_centre = centre.astype(np.float32)
+        self._obs_inv_half = (1.0 / half).astype(np.float32)
+
+    def normalize_obs(self, obs) -> np.ndarray:
+        """Observation(s) as the networks see them (float32; see _set_obs_bounds)."""
+        return (np.asarray(obs, dtype=np.float32) - self._obs_centre) * self._obs_inv_half
+
     def _make_optim(self):
         """torch.optim.Adam (for its state_dict format) stepped through the fused kernel.
 
@@ -340,7 +372,7 @@ class NAFAgent:
     # -------------------------------------------------------------- acting
     def mu(self, obs) -> np.ndarray:
         """Greedy action mu(s) (float64, in [low, high]) computed in numpy."""
-        x = np.asarray(obs, dtype=np.float32).reshape(-1)
+        x = self.normalize_obs(np.asarray(obs, dtype=np.float32).reshape(-1))
         views = self._mu_views
         for w, b in views[:-1]:
             x = x @ w
@@ -379,11 +411,11 @@ class NAFAgent:
             st.spilled += half
         row = st.buf[st.length]
         d, n = self.obs_dim, self.act_dim
-        row[:d] = obs
+        row[:d] = self.normalize_obs(obs)      # replay holds normalised observations
         row[d:d + n] = action
         row[d + n] = reward
         row[d + n + 1] = 0.0 if terminal else 1.0
-        row[d + n + 2:] = next_obs
+        row[d + n + 2:] = self.normalize_obs(next_obs)
         st.length += 1
         self.total_steps += 1
 
@@ -667,6 +699,14 @@ class NAFAgent:
             'seed': self.seed,
             'action_low': torch.from_numpy(self.action_low.copy()),
             'action_high': torch.from_numpy(self.action_high.copy()),
+            'obs_low': torch.from_numpy(self.obs_low.copy()) if self.obs_low is not None
+            else torch.zeros(0),
+            'obs_high': torch.from_numpy(self.obs_high.copy()) if self.obs_high is not None
+            else torch.zeros(0),
+            # the scaling the networks were trained with (restored as is by load: a resumed
+            # run keeps it even when the config's obs_normalize changed)
+            'obs_centre': torch.from_numpy(self._obs_centre.copy()),
+            'obs_inv_half': torch.from_numpy(self._obs_inv_half.copy()),
             'config_json': self.config.to_json(),
             'net': self.net.state_dict(),
             'target': self.target.state_dict(),
@@ -735,8 +775,15 @@ class NAFAgent:
             cfg = config or AgentConfig.from_json(st['config_json'])
         except ConfigError as e:
             raise CheckpointError(f'{path}: stored config unusable: {e}') from None
-        agent = cls(int(st['obs_dim']), int(st['act_dim']), cfg, seed=int(st.get('seed', 0)),
-                    action_low=np.asarray(st['action_low']), action_high=np.asarray(st['action_high']))
+        bounds = [np.asarray(st[k]) if k in st and st[k].numel() else None
+                  for k in ('obs_low', 'obs_high')]
+        try:
+            agent = cls(int(st['obs_dim']), int(st['act_dim']), cfg, seed=int(st.get('seed', 0)),
+                        action_low=np.asarray(st['action_low']),
+                        action_high=np.asarray(st['action_high']),
+                        obs_low=bounds[0], obs_high=bounds[1])
+        except (ConfigError, ValueError, TypeError) as e:
+            raise CheckpointError(f'{path}: checkpoint does not fit this code: {e}') from None
         agent._load_state_dict(st, path)
         return agent
 
@@ -770,6 +817,15 @@ class NAFAgent:
                 self._stream(int(sid)).noise[:] = noise[k].numpy()
             if 'curriculum_json' in st:
                 self.curriculum.load(json.loads(st['curriculum_json']))
+            # checkpoints from before observation scaling existed: identity (what they used)
+            centre = st.get('obs_centre', torch.zeros(self.obs_dim))
+            inv_half = st.get('obs_inv_half', torch.ones(self.obs_dim))
+            if tuple(centre.shape) != (self.obs_dim,) or tuple(inv_half.shape) != (self.obs_dim,) \
+                    or not (bool(torch.isfinite(centre).all()) and bool(torch.isfinite(inv_half).all())
+                            and bool((inv_half > 0).all())):
+                raise CheckpointError(f'{path}: observation scaling is malformed')
+            self._obs_centre = centre.numpy().astype(np.float32).copy()
+            self._obs_inv_half = inv_half.numpy().astype(np.float32).copy()
             size = int(st.get('buffer_size', 0))
             self.buffer.zero_()
             self.buffer_size, self._buf_pos = 0, 0

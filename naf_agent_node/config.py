@@ -41,6 +41,8 @@ class AgentConfig:
     l_diag_eps: float = 1e-4         # added to the diagonal
     l_scale: float = 1.0             # L = l_scale * (network's L): prior scale of P = L L^T
     l_preact_clip: float = 0.0       # clamp L's raw outputs to [-c, c] (0 = off): anti-explosion
+    obs_normalize: bool = True       # map the observation box's bounds to [-1, 1] (unbounded
+                                     # dims unchanged) before any network sees an observation
     # --- learning ---
     lr: float = 0.01
     lr_end: float = 0.0              # > 0: decay lr linearly to lr_end over lr_decay_steps updates

@@ -25,6 +25,7 @@ from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS,
                                    load_checkpoint_with_fallback, make_executor,
                                    rotate_checkpoint)
 from muscle_naf_msgs.msg import EpisodeSummary, MuscleExcitation, MuscleLayout, StepFeedback
+from muscle_sim_node.layout import observation_box
 from naf_agent_node.agent import CheckpointError, NAFAgent
 from naf_agent_node.config import ConfigError, load_agent_config
 from naf_agent_node.evaluation import summarize_final_distances
@@ -147,9 +148,21 @@ class NafAgentNode(Node):
 
     # --- set-up once a layout is known -----------------------------------------------------
     def on_layout(self, stream: Stream, msg: MuscleLayout):
+        anchors = np.array([from_point(p) for p in msg.anchors], dtype=np.float64).reshape(-1, 3)
+        if (not msg.muscle_names or len(anchors) != len(msg.muscle_names)
+                or msg.dimension not in (2, 3) or not np.all(np.isfinite(anchors))):
+            self.get_logger().error(
+                f"simulator '{stream.namespace}' sent a malformed muscle_layout "
+                f'({len(msg.muscle_names)} names, {len(anchors)} anchors, dimension '
+                f'{msg.dimension}): ignoring it')
+            return
         stream.layout = msg
         if self.agent is None:
-            self.agent = self.make_agent(obs_dim=3, act_dim=len(msg.muscle_names))
+            # the same observation box as the Gymnasium env (muscle_sim_node.layout), so a
+            # fresh agent scales targets exactly as the in-process trainer does
+            low, high = observation_box(anchors, msg.dimension)
+            self.agent = self.make_agent(obs_dim=3, act_dim=len(msg.muscle_names),
+                                         obs_low=low, obs_high=high)
         if self.agent.act_dim != len(msg.muscle_names):
             self.get_logger().error(
                 f"simulator '{stream.namespace}' has {len(msg.muscle_names)} muscles, the agent "
@@ -177,10 +190,11 @@ class NafAgentNode(Node):
         self.last_checkpoint_step = agent.total_steps
         return agent
 
-    def make_agent(self, obs_dim, act_dim) -> NAFAgent:
+    def make_agent(self, obs_dim, act_dim, obs_low=None, obs_high=None) -> NAFAgent:
         if self.mode != 'train':
             raise ConfigError(f'mode {self.mode} needs the checkpoint parameter')
-        agent = NAFAgent(obs_dim, act_dim, self.config, seed=self.seed)
+        agent = NAFAgent(obs_dim, act_dim, self.config, seed=self.seed,
+                         obs_low=obs_low, obs_high=obs_high)
         self.last_checkpoint_step = agent.total_steps
         return agent
 

@@ -227,7 +227,7 @@ def _run(args) -> int:
         eval_env = make_env(args.env)
     except EnvError as e:
         raise CliError(str(e)) from None
-    obs_dim, act_dim, lo, hi = env_dims(eval_env)
+    obs_dim, act_dim, _, _ = env_dims(eval_env)
     if args.resume:
         try:
             st = NAFAgent.read_checkpoint(args.resume)
@@ -244,7 +244,7 @@ def _run(args) -> int:
                            f'act_dim={agent.act_dim}; env {args.env} has {obs_dim}, {act_dim}')
     else:
         cfg = load_agent_config(args.config, args.set)
-        agent = NAFAgent(obs_dim, act_dim, cfg, seed=args.seed, action_low=lo, action_high=hi)
+        agent = NAFAgent.for_env(eval_env, cfg, seed=args.seed)
     torch.set_num_threads(cfg.num_threads)
     try:
         env = make_curriculum_env(args.env) if cfg.curriculum else make_env(args.env)

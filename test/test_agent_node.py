@@ -57,6 +57,18 @@ def test_two_simulators_in_two_namespaces_feed_one_agent(two_sim_run):
     assert (two_sim_run / 'checkpoint_final.pt').is_file()
 
 
+def test_node_scales_observations_like_the_gymnasium_env(two_sim_run):
+    """The agent node builds its observation box from the muscle_layout message; it must be
+    the env's, so that node- and trainer-made checkpoints are interchangeable."""
+    import gymnasium as gym
+    import muscle_sim_node.envs  # noqa: F401
+    from naf_agent_node.agent import NAFAgent
+    agent = NAFAgent.load(two_sim_run / 'checkpoint_final.pt')
+    box = gym.make('point2d_6').observation_space
+    assert np.allclose(agent.normalize_obs(box.low), -1.0, atol=1e-6)
+    assert np.allclose(agent.normalize_obs(box.high), 1.0, atol=1e-6)
+
+
 def test_evaluate_mode_loads_checkpoint_and_reports(two_sim_run, tmp_path):
     res = bringup('evaluate', '--env', 'point2d_6', '--checkpoint',
                   str(two_sim_run / 'checkpoint_final.pt'), '--eval-episodes', '4',

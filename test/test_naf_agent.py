@@ -247,3 +247,52 @@ def test_curriculum_shrinks_threshold():
     off = NAFAgent(3, 2, AgentConfig())
     off.set_success_threshold(0.005)
     assert off.success_threshold is None            # disabled: env left alone
+
+
+def test_observation_scaling_maps_the_box_to_unit_range_and_survives_checkpoints(tmp_path):
+    lo, hi = np.array([-0.1, -0.1, 0.0]), np.array([0.1, 0.1, np.inf])   # last dim unbounded
+    ag = NAFAgent(3, 2, AgentConfig(warmup_steps=0, batch_size=2), seed=0, obs_low=lo,
+                  obs_high=hi)
+    assert np.allclose(ag.normalize_obs([-0.1, 0.1, 7.0]), [-1.0, 1.0, 7.0])
+    assert np.allclose(ag.normalize_obs([0.0, 0.05, 0.0]), [0.0, 0.5, 0.0])
+    # the networks see the scaled observation: mu(raw) == mu of an unscaled twin at scaled obs
+    twin = NAFAgent(3, 2, AgentConfig(obs_normalize=False), seed=0, obs_low=lo, obs_high=hi)
+    twin.net.load_state_dict(ag.net.state_dict())
+    twin._refresh_views()
+    raw = np.array([0.03, -0.07, 0.2])
+    assert np.allclose(ag.mu(raw), twin.mu(ag.normalize_obs(raw)))
+    assert np.allclose(twin.normalize_obs(raw), raw)          # obs_normalize=False: identity
+    # replay rows hold scaled observations
+    ag.observe(raw, [0.5, 0.5], 1.0, 2 * raw, False)
+    ag.end_episode()
+    assert np.allclose(ag.buffer[0, :3].numpy(), ag.normalize_obs(raw))
+    assert np.allclose(ag.buffer[0, -3:].numpy(), ag.normalize_obs(2 * raw))
+    # the checkpoint keeps the scaling the networks were trained with, even if the config
+    # handed to load() says otherwise
+    path = ag.save(tmp_path / 'ck.pt')
+    for cfg in (None, AgentConfig(obs_normalize=False)):
+        b = NAFAgent.load(path, config=cfg)
+        assert np.array_equal(b.mu(raw), ag.mu(raw))
+    # a checkpoint from before scaling existed (no scaling keys) loads as identity
+    st = torch.load(path, weights_only=True)
+    for k in ('obs_centre', 'obs_inv_half', 'obs_low', 'obs_high'):
+        st.pop(k)
+    torch.save(st, tmp_path / 'old.pt')
+    assert np.allclose(NAFAgent.load(tmp_path / 'old.pt').normalize_obs(raw), raw)
+    # malformed scaling is refused with a clear error
+    st['obs_centre'] = torch.zeros(3)
+    st['obs_inv_half'] = torch.tensor([1.0, float('nan'), 1.0])
+    torch.save(st, tmp_path / 'bad.pt')
+    with pytest.raises(CheckpointError, match='observation scaling'):
+        NAFAgent.load(tmp_path / 'bad.pt')
+
+
+def test_for_env_takes_both_boxes():
+    import gymnasium as gym
+    import muscle_sim_node.envs  # noqa: F401
+    env = gym.make('point2d_14')
+    ag = NAFAgent.for_env(env, AgentConfig(), seed=0)
+    assert (ag.obs_dim, ag.act_dim) == (3, 14)
+    assert np.allclose(ag.normalize_obs(env.observation_space.high), 1.0)
+    assert np.allclose(ag.normalize_obs(env.observation_space.low), -1.0)
+    env.close()

@@ -30,8 +30,7 @@ ENV_KW = {'max_episode_steps': 50}
 
 def test_short_training_beats_random_policy():
     env, ev = make_env('point2d_6', **ENV_KW), make_env('point2d_6', **ENV_KW)
-    d, n, lo, hi = env_dims(env)
-    agent = NAFAgent(d, n, load_agent_config(None, SHORT), seed=0, action_low=lo, action_high=hi)
+    agent = NAFAgent.for_env(env, load_agent_config(None, SHORT), seed=0)
     Trainer(agent, env, None, seed=0, progress=False).run(SHORT_STEPS)
     assert agent.total_steps == SHORT_STEPS and agent.updates > 0.9 * SHORT_STEPS
     naf = evaluate_agent(agent, ev, episodes=40, seed=777).summary()
