@@ -1,7 +1,8 @@
 # NAF agent hyper-parameters: ONE set for every environment (the paper did the same).
-# These are the benchmark's settings (docs/RESULTS.md): the paper's values plus a linear lr
+# These are the benchmark's settings (docs/RESULTS.md): the paper's values plus four additions,
+# each measured to help: observations scaled to [-1, 1], hindsight relabelling, a linear lr
 # decay and the d_thres curriculum. The paper's reference configuration is
-#   --set lr_end=0 --set curriculum=false
+#   --set obs_normalize=false --set hindsight=false --set lr_end=0 --set curriculum=false
 # Read by `python -m naf_agent_node.train` and by the ROS agent node (naf_agent_node).
 # Sections are for reading only: they are flattened, so every key is unique across them.
 # Override from the command line: --set key=value (e.g. --set lr=0.001 --set hidden_mu=[64,64]).
@@ -16,6 +17,8 @@ network:
   l_diag: softplus          # softplus | exp : strictly positive diagonal of L (+ l_diag_eps)
   l_diag_eps: 1.0e-4
   l_preact_clip: 0.0        # clamp L's raw outputs to [-c, c] (0 = off)
+  obs_normalize: true       # map the observation box to [-1, 1] before the networks (targets
+                            # are in m, |s| <= 0.05: unscaled, the nets barely see them)
 learning:
   lr: 0.01                  # Adam (paper)
   lr_end: 0.0005            # > 0: linear decay lr -> lr_end over lr_decay_steps updates (0 = off;
@@ -31,6 +34,9 @@ learning:
   updates_per_step: 1
   backward: manual          # manual (hand-written gradients, ~2x faster) | autograd (reference)
 replay:                     # dual buffer: episode buffer -> back buffer at episode end
+  hindsight: true           # store each step twice: as played, and relabelled with the point
+                            # mass's end position as the target (a success: reward omega,
+                            # terminal). Training only; the policy still sees just the target.
   buffer_capacity: 50000
   episode_buffer_capacity: 5000
 target:

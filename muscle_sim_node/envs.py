@@ -25,7 +25,7 @@ import numpy as np
 from gymnasium import spaces
 
 from .layout import PAPER_ENVS, Layout, load_layout, observation_box
-from .task import MuscleTask
+from .task import MuscleTask, hindsight_transition
 
 
 class MuscleEnv(gym.Env):
@@ -57,6 +57,18 @@ class MuscleEnv(gym.Env):
         """Change d_thres (m) from the next step on (curriculum); validated like the YAML."""
         self.task.set_success_threshold(value)
         self.layout = self.task.layout
+
+    def relabel(self, info):
+        """(obs, reward, terminal) of the step that produced `info`, relabelled with the
+        achieved point-mass position as the target (task.hindsight_transition): the hook the
+        NAF trainer's hindsight replay looks for."""
+        lay = self.task.layout
+        target, r, terminal = hindsight_transition(info['point_mass'], info['step'],
+                                                   lay.success_threshold, lay.success_reward,
+                                                   lay.dimension)
+        obs = np.clip(target, self.observation_space.low,
+                      self.observation_space.high).astype(np.float32)
+        return obs, r, terminal
 
     def _obs(self, result):
         if result.step == 0:     # the target is constant within an episode

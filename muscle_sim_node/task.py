@@ -57,6 +57,20 @@ def reward(prev_distance: float, new_distance: float, step_index: int, threshold
     return -1.0, False
 
 
+def hindsight_transition(point_mass, step_index: int, threshold: float, success_reward: float,
+                         dimension: int = 3):
+    """The step just taken, relabelled as if its target had been where P ended up (hindsight
+    experience replay, Andrychowicz et al. 2017): returns (target, reward, terminal). The
+    relabelled distance is 0, so ``reward`` scores it as a success for any d_thres >= 0 and
+    the previous distance does not matter. Used by the learner during training only; the
+    policy still sees nothing but the target."""
+    target = np.array(point_mass, dtype=np.float64).reshape(3)
+    if dimension == 2:
+        target[1] = 0.0
+    r, terminal = reward(float('inf'), 0.0, max(1, int(step_index)), threshold, success_reward)
+    return target, r, terminal
+
+
 @dataclass
 class StepResult:
     """One observation of the task, after reset() (step 0) or after a step()."""

@@ -184,11 +184,12 @@ class ThresholdCurriculum:
 # Agent
 # ----------------------------------------------------------------------------------------
 class _Stream:
-    __slots__ = ('buf', 'length', 'noise', 'spilled')
+    __slots__ = ('buf', 'length', 'steps', 'noise', 'spilled')
 
     def __init__(self, cap: int, width: int, act_dim: int):
         self.buf = np.zeros((cap, width), dtype=np.float32)
-        self.length = 0
+        self.length = 0      # rows held (env steps + relabelled copies)
+        self.steps = 0       # env steps of the running episode
         self.noise = np.zeros(act_dim, dtype=np.float64)
         self.spilled = 0
 
@@ -400,6 +401,17 @@ class NAFAgent:
 
     # -------------------------------------------------------------- experience
     def observe(self, obs, action, reward, next_obs, terminal: bool, stream: int = 0):
+        """Store one env step in the stream's episode buffer (counts as an env step)."""
+        self._store(obs, action, reward, next_obs, terminal, stream)
+        self._stream(stream).steps += 1
+        self.total_steps += 1
+
+    def observe_relabelled(self, obs, action, reward, next_obs, terminal: bool, stream: int = 0):
+        """Store an extra, relabelled copy of the last step (hindsight replay): it goes through
+        the episode buffer like the real step (discarded with it) but is not an env step."""
+        self._store(obs, action, reward, next_obs, terminal, stream)
+
+    def _store(self, obs, action, reward, next_obs, terminal: bool, stream: int):
         st = self._stream(stream)
         if st.length == st.buf.shape[0]:
             # running episode longer than the episode buffer: spill its oldest half to the
@@ -417,7 +429,6 @@ class NAFAgent:
         row[d + n + 1] = 0.0 if terminal else 1.0
         row[d + n + 2:] = self.normalize_obs(next_obs)
         st.length += 1
-        self.total_steps += 1
 
     def _push(self, rows: np.ndarray):
         k = rows.shape[0]
@@ -436,7 +447,7 @@ class NAFAgent:
         st = self._stream(stream)
         if st.length:
             self._push(st.buf[:st.length])
-        st.length = 0
+        st.length = st.steps = 0
         st.noise[:] = self.config.ou_mu
         self.episodes += 1
         if self.config.target_update == 'episode':
@@ -446,12 +457,13 @@ class NAFAgent:
 
     def discard_episode(self, stream: int = 0):
         st = self._stream(stream)
-        st.length = 0
+        st.length = st.steps = 0
         st.noise[:] = self.config.ou_mu
 
     def episode_length(self, stream: int = 0) -> int:
+        """Env steps of the stream's running episode (relabelled copies not counted)."""
         s = self.streams.get(stream)
-        return 0 if s is None else s.length
+        return 0 if s is None else s.steps
 
     # -------------------------------------------------------------- learning
     def hard_update_target(self):

@@ -56,6 +56,8 @@ class AgentConfig:
     grad_clip: float = 0.0           # max global grad norm (0 = off)
     updates_per_step: int = 1        # gradient steps per env step (trainer)
     backward: str = 'manual'         # 'manual' (hand-written gradients, fast) or 'autograd'
+    hindsight: bool = False          # also store each step relabelled with the achieved position
+                                     # as the target (needs an env relabel(info) hook)
     # --- replay (dual buffer) ---
     buffer_capacity: int = 50000
     episode_buffer_capacity: int = 5000

@@ -26,6 +26,7 @@ from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS,
                                    rotate_checkpoint)
 from muscle_naf_msgs.msg import EpisodeSummary, MuscleExcitation, MuscleLayout, StepFeedback
 from muscle_sim_node.layout import observation_box
+from muscle_sim_node.task import hindsight_transition
 from naf_agent_node.agent import CheckpointError, NAFAgent
 from naf_agent_node.config import ConfigError, load_agent_config
 from naf_agent_node.evaluation import summarize_final_distances
@@ -51,6 +52,7 @@ class Stream:
     lost_since: float | None = None     # monotonic time the simulator was declared gone
     passive: bool = False               # playing an episode joined mid-way (not learned from)
     skip_eval_episode: bool = False     # the episode running when evaluation began (old d_thres)
+    obs_box: tuple | None = None        # (low, high) of the target observation (env's box)
 
 
 class NafAgentNode(Node):
@@ -157,10 +159,11 @@ class NafAgentNode(Node):
                 f'{msg.dimension}): ignoring it')
             return
         stream.layout = msg
+        stream.obs_box = observation_box(anchors, msg.dimension)
         if self.agent is None:
             # the same observation box as the Gymnasium env (muscle_sim_node.layout), so a
             # fresh agent scales targets exactly as the in-process trainer does
-            low, high = observation_box(anchors, msg.dimension)
+            low, high = stream.obs_box
             self.agent = self.make_agent(obs_dim=3, act_dim=len(msg.muscle_names),
                                          obs_low=low, obs_high=high)
         if self.agent.act_dim != len(msg.muscle_names):
@@ -257,6 +260,8 @@ class NafAgentNode(Node):
                 if learning:
                     self.agent.observe(s.obs, s.action, fb.reward, obs, bool(fb.terminal),
                                        s.index)
+                    if self.config.hindsight:
+                        self.observe_relabelled(s, fb)
                 if fb.terminal or fb.truncated:
                     self.end_episode(s, fb)
                     return
@@ -284,6 +289,16 @@ class NafAgentNode(Node):
         if learning:
             self.agent.update()  # overlaps with the simulator stepping on the action just sent
             self.maybe_checkpoint()
+
+    def observe_relabelled(self, s: Stream, fb: StepFeedback):
+        """Hindsight replay, as the in-process trainer does it (MuscleEnv.relabel): the step
+        again, with the point mass's position as the target (muscle_sim_node.task)."""
+        lay = s.layout
+        target, r, terminal = hindsight_transition(from_point(fb.point_mass), fb.step,
+                                                   float(lay.success_threshold),
+                                                   float(lay.success_reward), lay.dimension)
+        h_obs = np.clip(target, *s.obs_box).astype(np.float32)
+        self.agent.observe_relabelled(h_obs, s.action, r, h_obs, terminal, s.index)
 
     def end_episode(self, s: Stream, fb: StepFeedback):
         learning = self.mode == 'train' and not self.evaluating

@@ -103,12 +103,19 @@ class Trainer:
         last_bar = agent.total_steps
         act, observe, update, step = agent.act, agent.observe, agent.update, env.step
         ups = cfg.updates_per_step
+        relabel = getattr(env.unwrapped, 'relabel', None) if cfg.hindsight else None
+        if cfg.hindsight and not callable(relabel):
+            raise ConfigError('hindsight=true needs an env with a relabel(info) method '
+                              '(muscle_sim_node envs have one)')
         status = 'done'
         try:
             while agent.total_steps < total_steps:
                 a = act(obs, True)
                 obs2, r, term, trunc, info = step(a)
                 observe(obs, a, r, obs2, term)
+                if relabel is not None:
+                    h_obs, h_r, h_term = relabel(info)
+                    agent.observe_relabelled(h_obs, a, h_r, h_obs, h_term)
                 for _ in range(ups):
                     st = update()
                     if st is not None:

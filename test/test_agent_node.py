@@ -69,6 +69,27 @@ def test_node_scales_observations_like_the_gymnasium_env(two_sim_run):
     assert np.allclose(agent.normalize_obs(box.high), 1.0, atol=1e-6)
 
 
+def test_node_stores_hindsight_copies_of_every_step(two_sim_run):
+    """config/agent.yaml ships hindsight: true: each step the node learned from is followed
+    in the replay by its copy relabelled with the point mass's position (reward omega,
+    terminal), and only finished episodes reach the back buffer."""
+    from naf_agent_node.agent import NAFAgent
+    from naf_agent_node.config import load_agent_config
+    assert load_agent_config().hindsight
+    agent = NAFAgent.load(two_sim_run / 'checkpoint_final.pt')
+    rows = agent.buffer[:agent.buffer_size].numpy()
+    learned = sum(int(r[3]) for r in read_csv_rows(two_sim_run / 'episodes_train.csv'))
+    assert agent.buffer_size == 2 * learned
+    d, n = agent.obs_dim, agent.act_dim
+    real, copy = rows[0::2], rows[1::2]
+    assert np.all(copy[:, d + n] == 5.0) and np.all(copy[:, d + n + 1] == 0.0)
+    assert np.array_equal(real[:, d:d + n], copy[:, d:d + n])          # same excitation
+    assert np.all(np.abs(copy[:, :d]) <= 1.0)                        # inside the box
+    # a copy's target is where the point mass went: not the real target unless it hit it
+    missed = real[:, d + n + 1] == 1.0
+    assert np.all(np.any(real[missed, :d] != copy[missed, :d], axis=1))
+
+
 def test_evaluate_mode_loads_checkpoint_and_reports(two_sim_run, tmp_path):
     res = bringup('evaluate', '--env', 'point2d_6', '--checkpoint',
                   str(two_sim_run / 'checkpoint_final.pt'), '--eval-episodes', '4',

@@ -296,3 +296,21 @@ def test_for_env_takes_both_boxes():
     assert np.allclose(ag.normalize_obs(env.observation_space.high), 1.0)
     assert np.allclose(ag.normalize_obs(env.observation_space.low), -1.0)
     env.close()
+
+
+def test_relabelled_rows_follow_the_episode_but_are_not_env_steps():
+    ag = NAFAgent(3, 2, AgentConfig(warmup_steps=0, batch_size=2), seed=0)
+    o = np.array([0.1, 0.0, 0.2])
+    for _ in range(3):
+        ag.observe(o, [0.2, 0.3], -1.0, o, False)
+        ag.observe_relabelled(2 * o, [0.2, 0.3], 5.0, 2 * o, True)
+    assert ag.total_steps == 3 and ag.episode_length() == 3 and ag.buffer_size == 0
+    ag.discard_episode()                      # a lost episode takes its relabelled rows along
+    assert ag.episode_length() == 0 and ag.buffer_size == 0
+    ag.observe(o, [0.2, 0.3], -1.0, o, False)
+    ag.observe_relabelled(2 * o, [0.2, 0.3], 5.0, 2 * o, True)
+    ag.end_episode()
+    assert ag.buffer_size == 2 and ag.total_steps == 4
+    rows = ag.buffer[:2].numpy()
+    assert rows[1, 5] == 5.0 and rows[1, 6] == 0.0          # reward omega, terminal
+    assert np.allclose(rows[1, :3], 2 * o)

@@ -116,3 +116,13 @@ def test_train_and_evaluate_cli_resume_and_errors(tmp_path, capsys):
         code, out, err = _run(cli, argv, capsys)
         assert code == 2, (argv, err)
         assert err.count('\n') == 1 and 'error' in err, err
+
+
+def test_hindsight_needs_a_relabel_hook():
+    import gymnasium as gym
+    from naf_agent_node.config import AgentConfig, ConfigError
+    env = gym.make('Pendulum-v1')
+    agent = NAFAgent.for_env(env, AgentConfig(hindsight=True), seed=0)
+    with pytest.raises(ConfigError, match='relabel'):
+        Trainer(agent, env, None, progress=False, checkpoint_interval=0).run(10)
+    env.close()

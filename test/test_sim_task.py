@@ -168,3 +168,27 @@ def test_seeded_tasks_are_reproducible():
     finally:
         for t in (a, b, c):
             t.close()
+
+
+def test_hindsight_transition_is_a_success_at_the_achieved_position():
+    from muscle_sim_node.task import hindsight_transition
+    target, r, terminal = hindsight_transition([0.01, 0.002, -0.03], 7, threshold=0.0005,
+                                               success_reward=5.0, dimension=2)
+    assert np.allclose(target, [0.01, 0.0, -0.03]) and r == 5.0 and terminal
+    target, r, terminal = hindsight_transition([0.01, 0.002, -0.03], 1, 0.005, 3.0, dimension=3)
+    assert np.allclose(target, [0.01, 0.002, -0.03]) and r == 3.0 and terminal
+
+
+def test_env_relabel_uses_the_point_mass_and_the_task_reward():
+    import gymnasium as gym
+    import muscle_sim_node.envs  # noqa: F401
+    env = gym.make('point2d_6').unwrapped
+    env.reset(seed=3)
+    _, _, _, _, info = env.step(np.full(6, 0.3, dtype=np.float32))
+    obs, r, terminal = env.relabel(info)
+    assert np.allclose(obs, info['point_mass'], atol=1e-7) and obs.dtype == np.float32
+    assert r == env.layout.success_reward and terminal
+    # the relabelled observation is a real one: a reset at that target observes the same
+    o2, _ = env.reset(options={'target': info['point_mass']})
+    assert np.allclose(o2, obs)
+    env.close()

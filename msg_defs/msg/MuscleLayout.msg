@@ -15,6 +15,8 @@ string[] muscle_models
 float32[] max_force
 # Success threshold on |point_mass - target| (m).
 float32 success_threshold
+# Reward omega of a successful (terminal) step (paper eq. 6).
+float32 success_reward
 # Point-mass mass (kg).
 float32 mass
 # Control period: simulated time advanced per control step (s).
