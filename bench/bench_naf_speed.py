@@ -11,8 +11,8 @@ Reports, per env:
       autograd -- this package's fused block-diagonal net, numpy sampling/target, fused Adam
                   kernel called directly, autograd backward (backward=autograd);
       manual   -- the same with hand-written gradients (backward=manual, the default);
-  - full training loop (act + env.step + observe + update, as naf_agent_node.train does)
-    in steps/s for the default config.
+  - full training loop: naf_agent_node.train.Trainer itself (act + env.step + observe +
+    hindsight copies + update + curriculum) in steps/s, with the shipped config/agent.yaml.
 With --profile, the torch.profiler top ops of naive vs manual are printed ("before/after").
 """
 from __future__ import annotations
@@ -30,7 +30,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 torch.set_num_threads(1)
 
 from naf_agent_node.agent import NAFAgent  # noqa: E402
-from naf_agent_node.config import AgentConfig  # noqa: E402
+from naf_agent_node.config import AgentConfig, load_agent_config  # noqa: E402
 from naf_agent_node.envutil import env_dims, make_env  # noqa: E402
 
 
@@ -113,19 +113,17 @@ def env_only(env, steps):
 
 
 def train_loop(env, ag, steps):
-    """The trainer's inner loop (naf_agent_node.train.Trainer.run without logging)."""
-    obs, _ = env.reset(seed=0)
-    act, observe, update, step = ag.act, ag.observe, ag.update, env.step
+    """The real trainer (naf_agent_node.train.Trainer.run: act, env step, observe + hindsight
+    copies, update, curriculum, episode CSV rows in memory) with no run folder or progress
+    bar. Called twice: a 300-step warm-up (no updates before warmup_steps), then timed."""
+    from naf_agent_node.train import Trainer
+    tr = getattr(ag, '_bench_trainer', None)
+    if tr is None:
+        tr = ag._bench_trainer = Trainer(ag, env, None, seed=0, progress=False,
+                                         checkpoint_interval=0)
+    goal = ag.total_steps + steps
     t, c = time.perf_counter(), time.process_time()
-    for _ in range(steps):
-        a = act(obs, True)
-        obs2, r, term, trunc, info = step(a)
-        observe(obs, a, r, obs2, term)
-        update()
-        obs = obs2
-        if term or trunc:
-            ag.end_episode(success=bool(info.get('success')))
-            obs, _ = env.reset()
+    tr.run(goal)
     return steps / (time.perf_counter() - t), steps / (time.process_time() - c)
 
 
@@ -159,7 +157,8 @@ def main():
             r[f'update_us_{bw}'], r[f'update_cpu_us_{bw}'] = time_updates(ag.update)
             r[f'act_us_{bw}'], r[f'act_cpu_us_{bw}'] = time_updates(
                 lambda: ag.act(np.zeros(d, np.float32), True))
-        ag = NAFAgent(d, n, AgentConfig(), seed=0, action_low=lo, action_high=hi)
+        ag = NAFAgent.for_env(env, load_agent_config(), seed=0)   # the shipped config
+        results['train_config'] = json.loads(ag.config.to_json())
         train_loop(env, ag, 300)     # warm-up (no updates yet)
         r['train_steps_per_s'], r['train_steps_per_cpu_s'] = train_loop(env, ag, args.steps)
         r['load_average'] = list(__import__('os').getloadavg())

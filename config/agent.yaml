@@ -1,8 +1,9 @@
 # NAF agent hyper-parameters: ONE set for every environment (the paper did the same).
-# These are the benchmark's settings (docs/RESULTS.md): the paper's values plus four additions,
-# each measured to help: observations scaled to [-1, 1], hindsight relabelling, a linear lr
-# decay and the d_thres curriculum. The paper's reference configuration is
-#   --set obs_normalize=false --set hindsight=false --set lr_end=0 --set curriculum=false
+# These are the benchmark's settings (docs/RESULTS.md): the paper's values plus three additions,
+# each measured to help: observations scaled to [-1, 1], hindsight relabelling ('final' +
+# 4 'future' copies per step) and a linear lr decay. The d_thres curriculum is available but
+# off (no consistent gain once hindsight was on). The paper's reference configuration is
+#   --set obs_normalize=false --set hindsight=false --set lr_end=0
 # Read by `python -m naf_agent_node.train` and by the ROS agent node (naf_agent_node).
 # Sections are for reading only: they are flattened, so every key is unique across them.
 # Override from the command line: --set key=value (e.g. --set lr=0.001 --set hidden_mu=[64,64]).
@@ -37,6 +38,8 @@ replay:                     # dual buffer: episode buffer -> back buffer at epis
   hindsight: true           # store each step twice: as played, and relabelled with the point
                             # mass's end position as the target (a success: reward omega,
                             # terminal). Training only; the policy still sees just the target.
+  hindsight_future: 4       # + 4 copies per step relabelled with positions reached later in the
+                            # episode (HER 'future', k = 4), scored by the paper's reward
   buffer_capacity: 50000
   episode_buffer_capacity: 5000
 target:
@@ -51,7 +54,7 @@ exploration:                # Ornstein-Uhlenbeck noise on mu's output, reset eve
   ou_anneal_steps: 100000   # linear annealing of sigma over this many env steps
   ou_dt: 0.1
 curriculum:                 # d_thres curriculum (paper's discussion): the env applies it
-  curriculum: true          # (paper reference configuration: --set curriculum=false)
+  curriculum: false         # on: shrink d_thres x0.8 when 90 % of 100 episodes succeed
   curriculum_initial_threshold: 0.0   # 0 = start from the env's own threshold
   curriculum_window: 100
   curriculum_success_rate: 0.9

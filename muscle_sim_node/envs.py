@@ -58,14 +58,15 @@ class MuscleEnv(gym.Env):
         self.task.set_success_threshold(value)
         self.layout = self.task.layout
 
-    def relabel(self, info):
-        """(obs, reward, terminal) of the step that produced `info`, relabelled with the
-        achieved point-mass position as the target (task.hindsight_transition): the hook the
-        NAF trainer's hindsight replay looks for."""
+    def relabel(self, info, goal=None, previous_point_mass=None):
+        """(obs, reward, terminal) of the step that produced `info`, relabelled with another
+        target (task.hindsight_transition): by default the achieved point-mass position, or
+        `goal` (then previous_point_mass, P before the step, is needed). The hook the NAF
+        trainer's hindsight replay looks for."""
         lay = self.task.layout
         target, r, terminal = hindsight_transition(info['point_mass'], info['step'],
                                                    lay.success_threshold, lay.success_reward,
-                                                   lay.dimension)
+                                                   lay.dimension, goal, previous_point_mass)
         obs = np.clip(target, self.observation_space.low,
                       self.observation_space.high).astype(np.float32)
         return obs, r, terminal

@@ -58,16 +58,29 @@ def reward(prev_distance: float, new_distance: float, step_index: int, threshold
 
 
 def hindsight_transition(point_mass, step_index: int, threshold: float, success_reward: float,
-                         dimension: int = 3):
-    """The step just taken, relabelled as if its target had been where P ended up (hindsight
-    experience replay, Andrychowicz et al. 2017): returns (target, reward, terminal). The
-    relabelled distance is 0, so ``reward`` scores it as a success for any d_thres >= 0 and
-    the previous distance does not matter. Used by the learner during training only; the
-    policy still sees nothing but the target."""
-    target = np.array(point_mass, dtype=np.float64).reshape(3)
+                         dimension: int = 3, goal=None, previous_point_mass=None):
+    """A step that moved P from previous_point_mass to point_mass, relabelled with another
+    target (hindsight experience replay, Andrychowicz et al. 2017): returns (target, reward,
+    terminal), scored by ``reward`` like a real step.
+
+    goal None ('final' strategy): the target is where P ended up, so the step is a success
+    for any d_thres >= 0 and the previous position does not matter. goal given ('future'
+    strategy: a position P reached later in the episode): the distances to it decide, and
+    previous_point_mass is needed. Used by the learner during training only; the policy still
+    sees nothing but the target."""
+    p = np.array(point_mass, dtype=np.float64).reshape(3)
+    if dimension == 2:     # P moves in the plane y = 0; so do targets
+        p[1] = 0.0
+    target = p.copy() if goal is None else np.array(goal, dtype=np.float64).reshape(3)
     if dimension == 2:
         target[1] = 0.0
-    r, terminal = reward(float('inf'), 0.0, max(1, int(step_index)), threshold, success_reward)
+    new = float(np.linalg.norm(p - target))
+    prev = float('inf') if previous_point_mass is None else float(
+        np.linalg.norm(np.asarray(previous_point_mass, dtype=np.float64).reshape(3) - target))
+    if goal is not None and previous_point_mass is None:
+        raise ValueError('a relabelled goal needs previous_point_mass')
+    r, terminal = reward(prev, new, max(1, int(step_index)), threshold, success_reward,
+                         MIN_DECREASE)
     return target, r, terminal
 
 

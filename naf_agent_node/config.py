@@ -58,6 +58,8 @@ class AgentConfig:
     backward: str = 'manual'         # 'manual' (hand-written gradients, fast) or 'autograd'
     hindsight: bool = False          # also store each step relabelled with the achieved position
                                      # as the target (needs an env relabel(info) hook)
+    hindsight_future: int = 0        # and k more copies per step, relabelled with positions P
+                                     # reached later in the episode (HER 'future'), at its end
     # --- replay (dual buffer) ---
     buffer_capacity: int = 50000
     episode_buffer_capacity: int = 5000
@@ -121,6 +123,7 @@ class AgentConfig:
         need(self.grad_clip >= 0, 'grad_clip', 'must be >= 0 (0 = off)')
         need(self.backward in ('manual', 'autograd'), 'backward', "must be 'manual' or 'autograd'")
         need(self.updates_per_step >= 0, 'updates_per_step', 'must be >= 0')
+        need(self.hindsight_future >= 0, 'hindsight_future', 'must be >= 0')
         need(self.buffer_capacity >= self.batch_size, 'buffer_capacity', 'must be >= batch_size')
         need(self.episode_buffer_capacity >= 1, 'episode_buffer_capacity', 'must be >= 1')
         need(self.target_update in ('episode', 'steps', 'soft'), 'target_update',

@@ -29,6 +29,7 @@ from muscle_sim_node.layout import observation_box
 from muscle_sim_node.task import hindsight_transition
 from naf_agent_node.agent import CheckpointError, NAFAgent
 from naf_agent_node.config import ConfigError, load_agent_config
+from naf_agent_node.hindsight import FutureRelabeller
 from naf_agent_node.evaluation import summarize_final_distances
 
 
@@ -53,6 +54,8 @@ class Stream:
     passive: bool = False               # playing an episode joined mid-way (not learned from)
     skip_eval_episode: bool = False     # the episode running when evaluation began (old d_thres)
     obs_box: tuple | None = None        # (low, high) of the target observation (env's box)
+    point_mass: np.ndarray | None = None    # P in the last feedback (hindsight 'future')
+    future: FutureRelabeller | None = None  # this episode's steps for hindsight 'future'
 
 
 class NafAgentNode(Node):
@@ -206,6 +209,8 @@ class NafAgentNode(Node):
         if self.mode == 'train' and not self.evaluating and self.agent is not None:
             lost = self.agent.episode_length(s.index)
             self.agent.discard_episode(s.index)
+            if s.future is not None:
+                s.future.clear()
             if lost:
                 self.faults['episodes_discarded'] += 1
                 self.faults['steps_discarded'] += lost
@@ -279,7 +284,7 @@ class NafAgentNode(Node):
         if self.train_clock is None:
             self.train_clock = (time.monotonic(), self.agent.total_steps)
         self.steps_acted += 1
-        s.step, s.obs = fb.step, obs
+        s.step, s.obs, s.point_mass = fb.step, obs, from_point(fb.point_mass)
         s.action = self.agent.act(obs, explore=learning, stream=s.index)
         out = MuscleExcitation(episode=fb.episode, step=fb.step, excitation=s.action.tolist())
         out.header.frame_id = FRAME_ID
@@ -299,10 +304,31 @@ class NafAgentNode(Node):
                                                    float(lay.success_reward), lay.dimension)
         h_obs = np.clip(target, *s.obs_box).astype(np.float32)
         self.agent.observe_relabelled(h_obs, s.action, r, h_obs, terminal, s.index)
+        if self.config.hindsight_future:
+            if s.future is None:
+                s.future = FutureRelabeller(self.config.hindsight_future, seed=self.seed)
+            s.future.add(s.action, s.point_mass, from_point(fb.point_mass), fb.step)
+
+    def relabel_future(self, s: Stream, episode: int):
+        """At a learned episode's end: its 'future' copies (naf_agent_node.hindsight)."""
+        if s.future is None or not s.future.steps:
+            return
+        lay = s.layout
+        threshold = self.agent.success_threshold or float(lay.success_threshold)  # curriculum's
+
+        def relabel(p, step, goal, prev):
+            target, r, terminal = hindsight_transition(
+                p, step, threshold, float(lay.success_reward),
+                lay.dimension, goal, prev)
+            return np.clip(target, *s.obs_box).astype(np.float32), r, terminal
+        for h_obs, a, r, terminal in s.future.relabelled(relabel, episode):
+            self.agent.observe_relabelled(h_obs, a, r, h_obs, terminal, s.index)
 
     def end_episode(self, s: Stream, fb: StepFeedback):
         learning = self.mode == 'train' and not self.evaluating
         if learning:
+            if self.config.hindsight:
+                self.relabel_future(s, self.agent.episodes)
             self.agent.end_episode(s.index, success=bool(fb.terminal))
             self.publish_threshold()
         s.obs, s.step = None, fb.step

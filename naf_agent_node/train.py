@@ -107,6 +107,12 @@ class Trainer:
         if cfg.hindsight and not callable(relabel):
             raise ConfigError('hindsight=true needs an env with a relabel(info) method '
                               '(muscle_sim_node envs have one)')
+        from .hindsight import FutureRelabeller
+        future = FutureRelabeller(cfg.hindsight_future if relabel else 0, seed=self.seed)
+
+        def relabel_future(p, step, goal, prev):
+            return relabel({'point_mass': p, 'step': step}, goal, prev)
+        p_prev = info.get('point_mass')
         status = 'done'
         try:
             while agent.total_steps < total_steps:
@@ -116,6 +122,8 @@ class Trainer:
                 if relabel is not None:
                     h_obs, h_r, h_term = relabel(info)
                     agent.observe_relabelled(h_obs, a, h_r, h_obs, h_term)
+                    future.add(a, p_prev, info['point_mass'], info['step'])
+                    p_prev = info['point_mass']
                 for _ in range(ups):
                     st = update()
                     if st is not None:
@@ -127,6 +135,8 @@ class Trainer:
                 obs = obs2
                 if term or trunc:
                     success = info.get('success')
+                    for h_obs, h_a, h_r, h_term in future.relabelled(relabel_future, agent.episodes):
+                        agent.observe_relabelled(h_obs, h_a, h_r, h_obs, h_term)
                     agent.end_episode(success=None if success is None else bool(success))
                     dist = float(info['distance']) if 'distance' in info else float('nan')
                     self.recent_dist.append(dist)
@@ -149,6 +159,7 @@ class Trainer:
                     self._apply_threshold()
                     ep_ret, ep_len, losses, qs, n_upd_ep = 0.0, 0, 0.0, 0.0, 0
                     obs, info = env.reset()
+                    p_prev = info.get('point_mass')
                     if next_ckpt is not None and agent.total_steps >= next_ckpt:
                         self.checkpoint(f'checkpoints/step_{agent.total_steps:08d}.pt')
                         next_ckpt = (agent.total_steps // self.ckpt_interval + 1) * self.ckpt_interval

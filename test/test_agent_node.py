@@ -70,24 +70,37 @@ def test_node_scales_observations_like_the_gymnasium_env(two_sim_run):
 
 
 def test_node_stores_hindsight_copies_of_every_step(two_sim_run):
-    """config/agent.yaml ships hindsight: true: each step the node learned from is followed
-    in the replay by its copy relabelled with the point mass's position (reward omega,
-    terminal), and only finished episodes reach the back buffer."""
+    """config/agent.yaml ships hindsight: each step the node learned from is followed in the
+    replay by its copy relabelled with the point mass's position (reward omega, terminal);
+    at the episode's end come hindsight_future copies per step but the last (later positions
+    as targets, scored by the paper's rule). Only finished episodes reach the back buffer,
+    whole, in the order they ended (the CSV's order)."""
     from naf_agent_node.agent import NAFAgent
     from naf_agent_node.config import load_agent_config
-    assert load_agent_config().hindsight
+    cfg = load_agent_config()
+    assert cfg.hindsight
+    k = cfg.hindsight_future
     agent = NAFAgent.load(two_sim_run / 'checkpoint_final.pt')
     rows = agent.buffer[:agent.buffer_size].numpy()
-    learned = sum(int(r[3]) for r in read_csv_rows(two_sim_run / 'episodes_train.csv'))
-    assert agent.buffer_size == 2 * learned
+    lengths = [int(r[3]) for r in read_csv_rows(two_sim_run / 'episodes_train.csv')]
+    assert agent.buffer_size == sum(2 * s + k * (s - 1) for s in lengths)
     d, n = agent.obs_dim, agent.act_dim
-    real, copy = rows[0::2], rows[1::2]
-    assert np.all(copy[:, d + n] == 5.0) and np.all(copy[:, d + n + 1] == 0.0)
-    assert np.array_equal(real[:, d:d + n], copy[:, d:d + n])          # same excitation
-    assert np.all(np.abs(copy[:, :d]) <= 1.0)                        # inside the box
-    # a copy's target is where the point mass went: not the real target unless it hit it
-    missed = real[:, d + n + 1] == 1.0
-    assert np.all(np.any(real[missed, :d] != copy[missed, :d], axis=1))
+    start = 0
+    for s in lengths:
+        block = rows[start:start + 2 * s + k * (s - 1)]
+        start += len(block)
+        real, copy, future = block[0:2 * s:2], block[1:2 * s:2], block[2 * s:]
+        assert np.all(copy[:, d + n] == 5.0) and np.all(copy[:, d + n + 1] == 0.0)
+        assert np.array_equal(real[:, d:d + n], copy[:, d:d + n])      # same excitation
+        assert np.all(np.abs(copy[:, :d]) <= 1.0)                    # inside the box
+        # a copy's target is where P went: not the real target unless the step hit it
+        missed = real[:, d + n + 1] == 1.0
+        assert np.all(np.any(real[missed, :d] != copy[missed, :d], axis=1))
+        if k:
+            # future targets are positions reached in this episode: some step's copy target
+            targets = {tuple(t) for t in copy[:, :d]}
+            assert all(tuple(t) in targets for t in future[:, :d])
+            assert set(np.unique(future[:, d + n + 1])) <= {0.0, 1.0}
 
 
 def test_evaluate_mode_loads_checkpoint_and_reports(two_sim_run, tmp_path):

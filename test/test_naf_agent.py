@@ -314,3 +314,25 @@ def test_relabelled_rows_follow_the_episode_but_are_not_env_steps():
     rows = ag.buffer[:2].numpy()
     assert rows[1, 5] == 5.0 and rows[1, 6] == 0.0          # reward omega, terminal
     assert np.allclose(rows[1, :3], 2 * o)
+
+
+def test_future_relabeller_uses_later_positions_only():
+    from naf_agent_node.hindsight import FutureRelabeller
+    fr = FutureRelabeller(k=3, seed=0)
+    ps = [np.array([0.001 * i, 0.0, 0.0]) for i in range(6)]
+    for t in range(1, 6):
+        fr.add([0.1 * t], ps[t - 1], ps[t], t)
+    seen = []
+
+    def relabel(p, step, goal, prev):
+        seen.append((step, float(goal[0])))
+        return np.asarray(goal), -1.0, False
+    out = list(fr.relabelled(relabel, episode=0))
+    assert len(out) == 3 * 4 and not fr.steps          # k per step but the last; cleared
+    assert all(goal > 0.001 * step - 1e-12 for step, goal in seen)   # goals come from later
+    again = FutureRelabeller(k=3, seed=0)
+    for t in range(1, 6):
+        again.add([0.1 * t], ps[t - 1], ps[t], t)
+    seen_first, seen[:] = list(seen), []
+    list(again.relabelled(relabel, episode=0))
+    assert seen == seen_first                            # deterministic per (seed, episode)

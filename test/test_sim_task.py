@@ -192,3 +192,19 @@ def test_env_relabel_uses_the_point_mass_and_the_task_reward():
     o2, _ = env.reset(options={'target': info['point_mass']})
     assert np.allclose(o2, obs)
     env.close()
+
+
+def test_hindsight_future_goal_is_scored_by_the_reward_rule():
+    from muscle_sim_node.task import hindsight_transition
+    prev, p = [0.0, 0.0, 0.0], [0.01, 0.0, 0.0]
+    # goal ahead of the move: distance fell from 20 to 10 mm -> 1/t
+    _, r, term = hindsight_transition(p, 4, 0.005, 5.0, 2, goal=[0.02, 0, 0], previous_point_mass=prev)
+    assert (r, term) == (0.25, False)
+    # goal behind: distance grew -> -1
+    _, r, term = hindsight_transition(p, 4, 0.005, 5.0, 2, goal=[-0.01, 0, 0], previous_point_mass=prev)
+    assert (r, term) == (-1.0, False)
+    # goal within d_thres of P -> omega, terminal
+    _, r, term = hindsight_transition(p, 4, 0.005, 5.0, 2, goal=[0.013, 0, 0], previous_point_mass=prev)
+    assert (r, term) == (5.0, True)
+    with pytest.raises(ValueError):
+        hindsight_transition(p, 4, 0.005, 5.0, 2, goal=[0.02, 0, 0])
