@@ -84,18 +84,26 @@ def log_times(text, pattern):
             re.finditer(r'\[(\d+\.\d+)\] \[naf_agent_node\]: ' + pattern, text)]
 
 
-def buffer_episodes(checkpoint):
-    """The back buffer of a checkpoint cut into episodes: obs = the target, constant
-    within an episode. Returns [(length, ends terminal)]."""
+def buffer_episodes(checkpoint, lengths):
+    """The back buffer of a checkpoint cut into the episodes of the CSV (`lengths`, in the
+    order they ended, which is the order they were pushed). With hindsight an episode of s
+    steps is 2 s + k (s - 1) rows: step, its relabelled copy, ..., then the k 'future' copies
+    per step. Checks every block (all rows accounted for, the played steps share one target)
+    and returns [(length, ends terminal)]."""
     from naf_agent_node.agent import NAFAgent
+    from naf_agent_node.config import AgentConfig
     st = NAFAgent.read_checkpoint(checkpoint)
+    cfg = AgentConfig.from_json(st['config_json'])
     rows = st['buffer'].numpy()
-    assert st['buffer_size'] == len(rows) < st['buffer'].shape[0] + 1
+    assert st['buffer_size'] == len(rows)
     out, start = [], 0
-    for i in range(1, len(rows) + 1):
-        if i == len(rows) or not np.array_equal(rows[i, :3], rows[start, :3]):
-            out.append((i - start, rows[i - 1, 3 + 6 + 1] == 0.0))
-            start = i
+    for s in lengths:
+        size = (2 * s + cfg.hindsight_future * (s - 1)) if cfg.hindsight else s
+        played = rows[start:start + size][0:2 * s:2] if cfg.hindsight else rows[start:start + s]
+        assert len(played) == s and np.all(played[:, :3] == played[0, :3])
+        out.append((s, played[-1, 3 + 6 + 1] == 0.0))
+        start += size
+    assert start == len(rows), (start, len(rows))
     return out, st
 
 
@@ -142,10 +150,10 @@ def test_simulator_killed_and_restarted_agent_discards_partial_episode_and_resum
     assert episode_numbers[n_before:n_before + 2] == [0, 1], episode_numbers
     # No half episode in the back buffer: every stored episode is complete (truncated at
     # `long` or ending in a terminal transition), and all other steps are there.
-    eps, st = buffer_episodes(run / 'checkpoint_latest.pt')
+    eps, st = buffer_episodes(run / 'checkpoint_latest.pt', [int(r[3]) for r in rows])
     assert all(length == long or terminal for length, terminal in eps), eps
     assert len(eps) == len(rows) == st['counters']['episodes']
-    running = st['counters']['total_steps'] - lost - st['buffer_size']
+    running = st['counters']['total_steps'] - lost - sum(length for length, _ in eps)
     assert 0 <= running < long  # the episode running at shutdown is not stored
     detect = gone[0] - t_kill
     first_step_after = back[0] - t_restart
