@@ -106,6 +106,7 @@ def check_args(args):
     need(0 <= args.seed <= 2**31 - 1 - args.num_sims, f'--seed {args.seed}: must be in 0..2^31-65')
     need(0 <= args.domain_id <= 101, f'--domain-id {args.domain_id}: must be in 1..101 (0: a free one)')
     need(args.max_restarts >= 0, f'--max-restarts {args.max_restarts}: must be >= 0')
+    need(args.episodes_per_bag >= 1, f'--episodes-per-bag {args.episodes_per_bag}: must be >= 1')
     need(args.mode == 'train' or args.checkpoint, f'{args.mode} needs --checkpoint')
     sim_params = params_file(args.env)
     layout = check_sim_params(sim_params)
@@ -203,6 +204,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help='agent config override (repeatable)')
     ap.add_argument('--run-dir', default='', help='run folder (default runs/<mode>_<env>_<time>)')
     ap.add_argument('--no-record', action='store_true', help='do not start episode_recorder')
+    # A trained agent ends an episode every 1-5 steps (~100 episodes/s): a bag per episode
+    # is more files than the recorder can open and close, so runs group episodes by default.
+    ap.add_argument('--record-split', choices=['episode', 'episodes', 'run'], default='episodes',
+                    help='recorder bag split (default: episodes, see --episodes-per-bag)')
+    ap.add_argument('--episodes-per-bag', type=int, default=200,
+                    help='episodes per bag with --record-split episodes (default 200)')
     ap.add_argument('--domain-id', type=int, default=0, help='ROS_DOMAIN_ID (default: a free one)')
     ap.add_argument('--network', action='store_true',
                     help='keep the environment\'s ROS_DOMAIN_ID / discovery range (multi-machine)')
@@ -242,7 +249,8 @@ def main(argv=None) -> int:
         if not args.no_record:  # one recorder per namespace, first: it misses nothing
             for i, ns in enumerate(namespaces):
                 rec = ['--ros-args', '-p', f'output_dir:={run_dir / "bags" / (ns or "env")}',
-                       '-p', f'run_name:={run_dir.name}']
+                       '-p', f'run_name:={run_dir.name}', '-p', f'split:={args.record_split}',
+                       '-p', f'episodes_per_bag:={args.episodes_per_bag}']
                 if ns:
                     rec += ['-r', f'__ns:=/{ns}']
                 procs.append(Process(f'recorder{i}', [executable('episode_recorder'), *rec], env,

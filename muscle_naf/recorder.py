@@ -166,6 +166,11 @@ class EpisodeRecorder(Node):
         self.episode_starts = []     # (receive stamp, episode) of each episode's first feedback
         self.last_episode = None     # from any episode-tagged message
         self.feedback_stamps = {}    # StepFeedback header stamp -> episode (recent ones)
+        # Loss detection: the feedback of an episode counts its steps 0, 1, 2, ... and the
+        # episodes count 0, 1, 2, ...; a hole means the recorder (or DDS) lost messages.
+        self.last_feedback = None    # (episode, step) of the newest StepFeedback
+        self.missed_steps = 0        # feedback steps missing inside the episodes seen
+        self.missed_episodes = 0     # whole episodes of which no feedback arrived
         self.held = deque()          # untagged messages waiting for attribution
         self.callbacks = 0
         self.last_callback = {}  # resolved topic -> monotonic time of its last callback
@@ -319,6 +324,7 @@ class EpisodeRecorder(Node):
         episode = int(msg.episode)
         self.last_episode = episode
         if type_name.endswith('/StepFeedback'):
+            self._check_loss(episode, int(msg.step))
             self.feedback_stamps[(msg.header.stamp.sec, msg.header.stamp.nanosec)] = episode
             if len(self.feedback_stamps) > 4096:
                 del self.feedback_stamps[next(iter(self.feedback_stamps))]
@@ -333,6 +339,23 @@ class EpisodeRecorder(Node):
             if bag is not None and (self.split == 'episode' or (
                     self.split == 'episodes' and episode % self.per_bag == self.per_bag - 1)):
                 bag.summarized = True
+
+    def _check_loss(self, episode: int, step: int):
+        last = self.last_feedback
+        self.last_feedback = (episode, step)
+        if last is None or episode < last[0]:      # first one, or the simulator restarted
+            return
+        before = self.missed_steps + self.missed_episodes
+        if episode == last[0]:
+            self.missed_steps += max(0, step - last[1] - 1)   # a repeat (same step) is no loss
+        else:
+            self.missed_episodes += episode - last[0] - 1
+            self.missed_steps += step                          # its steps before this one
+        if self.missed_steps + self.missed_episodes > before:
+            self.get_logger().warning(
+                f'step_feedback lost before episode {episode} step {step} (so far '
+                f'{self.missed_steps} steps, {self.missed_episodes} whole episodes): the '
+                f'recorder falls behind, try a coarser split', throttle_duration_sec=5.0)
 
     def _flush_held(self, force=False):
         """Attribute and write the untagged messages held for at least HOLD_S."""
@@ -405,7 +428,8 @@ class EpisodeRecorder(Node):
         total = sum(self.received.values())
         self.get_logger().info(
             f'recorder stopped: {total} messages received, {len(self.closed)} bags closed; '
-            f'received per topic: {dict(sorted(self.received.items()))}')
+            f'received per topic: {dict(sorted(self.received.items()))}; step_feedback lost: '
+            f'{self.missed_steps} steps, {self.missed_episodes} whole episodes')
 
     def drain(self, executor, max_seconds=2.0, idle_seconds=0.1):
         """After a stop signal: take what the middleware already holds, then return.

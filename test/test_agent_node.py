@@ -134,8 +134,11 @@ def test_recorder_started_by_bringup_captures_the_real_agents_episodes(tmp_path)
     from rosbags.highlevel import AnyReader
     from muscle_naf.bag_common import build_typestore  # the stack's types, custom ones too
     res = bringup('train', '--env', 'point2d_6', '--steps', '600', '--eval-episodes', '0',
-                  '--run-dir', str(tmp_path), '--seed', '5', '--set', 'warmup_steps=100')
+                  '--run-dir', str(tmp_path), '--seed', '5', '--set', 'warmup_steps=100',
+                  '--record-split', 'episode')
     assert res.returncode == 0, res.stdout + res.stderr
+    log = (tmp_path / 'logs' / 'recorder0.log').read_text()
+    assert 'step_feedback lost: 0 steps, 0 whole episodes' in log, log[-2000:]
     rows = read_csv_rows(tmp_path / 'episodes_train.csv')
     assert len(rows) >= 3
     bags = sorted((tmp_path / 'bags' / 'env').iterdir())
@@ -157,6 +160,28 @@ def test_recorder_started_by_bringup_captures_the_real_agents_episodes(tmp_path)
         assert seen['step_feedback'] == set(range(steps + 1)), (episode, steps)
         assert seen['excitation'] == set(range(steps)), (episode, steps)
         assert seen['episode_summary'] == 1
+
+
+def test_bringup_groups_episodes_into_bags_by_default_and_loses_nothing(two_sim_run, tmp_path):
+    """A trained agent ends an episode every step or few, faster than a bag per episode can
+    be opened and closed; the bringup's default groups episodes (--episodes-per-bag), and
+    the recorder's loss counter (holes in the feedback's episode/step sequence) stays 0."""
+    from rosbags.highlevel import AnyReader
+    from muscle_naf.bag_common import build_typestore
+    res = bringup('evaluate', '--env', 'point2d_6', '--checkpoint',
+                  str(two_sim_run / 'checkpoint_final.pt'), '--eval-episodes', '12',
+                  '--episodes-per-bag', '5', '--run-dir', str(tmp_path))
+    assert res.returncode == 0, res.stdout + res.stderr
+    log = (tmp_path / 'logs' / 'recorder0.log').read_text()
+    assert 'step_feedback lost: 0 steps, 0 whole episodes' in log, log[-2000:]
+    bags = sorted(p.parent for p in (tmp_path / 'bags' / 'env').glob('*/metadata.yaml'))
+    assert [b.name.rsplit('_ep', 1)[1] for b in bags][:2] == ['000000-000004', '000005-000009']
+    summaries = []
+    with AnyReader(bags, default_typestore=build_typestore()) as reader:
+        for conn, _, raw in reader.messages():
+            if conn.topic.endswith('episode_summary'):
+                summaries.append(reader.deserialize(raw, conn.msgtype).episode)
+    assert len(summaries) >= 12 and len(set(summaries)) == len(summaries)
 
 
 def test_short_seeded_training_over_dds_beats_random_policy(tmp_path):

@@ -305,7 +305,8 @@ def test_recorder_killed_in_a_bringup_run_is_restarted_and_finished_bags_stay_re
     bags = run / 'bags' / 'env'
     proc = subprocess.Popen([executable('muscle_naf_bringup'), 'train', '--env', 'point2d_6',
                              '--steps', '3000', '--eval-episodes', '0', '--run-dir', str(run),
-                             '--quiet', '--set', 'warmup_steps=50'], env=ros_env(),
+                             '--quiet', '--set', 'warmup_steps=50', '--record-split', 'episode'],
+                            env=ros_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     out = ''
     try:
