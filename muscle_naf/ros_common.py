@@ -16,8 +16,10 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 FRAME_ID = 'world'
 
-# Lock-step traffic: reliable and deep enough that a burst (terminal + next step 0) never drops.
-STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+# Lock-step traffic: reliable, and deep enough that a burst (terminal + next step 0) never drops
+# and that a reader falling behind for a while (the recorder on a loaded machine: ~1.4 % of
+# step_feedback lost with depth 100 in the main job) catches up from the writer's history.
+STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                         reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
 # Latched: late joiners (an agent, a recorder, RViz) still get the layout.

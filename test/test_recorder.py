@@ -365,3 +365,28 @@ def test_best_effort_publisher_is_recorded(tmp_path):
     topic = info['rosbag2_bagfile_information']['topics_with_message_count'][0]
     qos = YAML(typ='safe').load(topic['topic_metadata']['offered_qos_profiles'])
     assert qos[0]['reliability'] == 2  # best effort
+
+
+def test_loss_counter_finds_holes_in_the_feedback_sequence():
+    """EpisodeRecorder._check_loss on its own (no ROS graph needed): holes in the step or
+    episode sequence count as lost; repeats and simulator restarts do not."""
+    from muscle_naf.recorder import EpisodeRecorder
+
+    class Log:
+        warnings = []
+
+        def warning(self, text, **_):
+            self.warnings.append(text)
+    rec = EpisodeRecorder.__new__(EpisodeRecorder)
+    rec.last_feedback, rec.missed_steps, rec.missed_episodes = None, 0, 0
+    log = Log()
+    rec.get_logger = lambda: log
+    for episode, step in [(0, 0), (0, 1), (0, 1), (0, 2), (1, 0), (1, 1)]:  # a repeat: fine
+        rec._check_loss(episode, step)
+    assert (rec.missed_steps, rec.missed_episodes) == (0, 0) and not log.warnings
+    rec._check_loss(1, 4)          # steps 2 and 3 lost
+    rec._check_loss(4, 1)          # episodes 2 and 3 lost, and step 0 of episode 4
+    assert (rec.missed_steps, rec.missed_episodes) == (3, 2) and log.warnings
+    rec._check_loss(0, 0)          # the simulator restarted: counting starts again
+    rec._check_loss(0, 1)
+    assert (rec.missed_steps, rec.missed_episodes) == (3, 2)
