@@ -333,6 +333,10 @@ def main(argv=None) -> int:
 
 
 def entry():
+    # Ctrl-C / SIGINT always stops the run cleanly, also when the bringup was started from a
+    # non-interactive shell's background job (which starts programs with SIGINT ignored, and
+    # Python then keeps it ignored): what the tests and users expect of a launcher.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     sys.exit(main())
 
