@@ -86,7 +86,8 @@ class BagSink:
         self.count = 0
         self.episodes: set[int] = set()
         self.superseded_at = None  # monotonic time a later bag was opened
-        self.summarized = False  # EpisodeSummary of the last episode of this bag seen
+        self.summarized = False  # last episode of this bag complete: its EpisodeSummary and
+                                 # the StepFeedback of its final step both recorded
 
     def write(self, topic: str, type_name: str, qos_list, stamp: int, data: bytes):
         conn = self.connections.get(topic)
@@ -171,6 +172,11 @@ class EpisodeRecorder(Node):
         self.last_feedback = None    # (episode, step) of the newest StepFeedback
         self.missed_steps = 0        # feedback steps missing inside the episodes seen
         self.missed_episodes = 0     # whole episodes of which no feedback arrived
+        # Completion of an episode: the summary's step count and the last feedback step seen.
+        # A bag closes soon after its last episode is complete; the topics' queues are taken
+        # in no fixed order, so a summary can come in while feedback is still queued.
+        self.summary_steps = {}      # episode -> EpisodeSummary.steps
+        self.feedback_step = {}      # episode -> highest StepFeedback.step recorded
         self.held = deque()          # untagged messages waiting for attribution
         self.callbacks = 0
         self.last_callback = {}  # resolved topic -> monotonic time of its last callback
@@ -334,7 +340,16 @@ class EpisodeRecorder(Node):
                 del self.episode_starts[:-64]
             self.current_episode = episode
         self._route(topic, stamp, data, episode)
-        if type_name.endswith('/EpisodeSummary'):
+        if type_name.endswith('/StepFeedback'):
+            self.feedback_step[episode] = max(self.feedback_step.get(episode, -1), int(msg.step))
+        elif type_name.endswith('/EpisodeSummary'):
+            self.summary_steps[episode] = int(msg.steps)
+        else:
+            return
+        for table in (self.feedback_step, self.summary_steps):   # bounded: recent episodes
+            if len(table) > 4096:
+                del table[next(iter(table))]
+        if self.feedback_step.get(episode, -1) >= self.summary_steps.get(episode, 2**32):
             bag = self.bags.get(self._key(episode))
             if bag is not None and (self.split == 'episode' or (
                     self.split == 'episodes' and episode % self.per_bag == self.per_bag - 1)):
