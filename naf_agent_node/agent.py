@@ -373,7 +373,7 @@ class NAFAgent:
     # -------------------------------------------------------------- acting
     def mu(self, obs) -> np.ndarray:
         """Greedy action mu(s) (float64, in [low, high]) computed in numpy."""
-        x = self.normalize_obs(np.asarray(obs, dtype=np.float32).reshape(-1))
+        x = self.normalize_obs(obs).reshape(-1)
         views = self._mu_views
         for w, b in views[:-1]:
             x = x @ w

@@ -266,7 +266,7 @@ class NafAgentNode(Node):
                     self.agent.observe(s.obs, s.action, fb.reward, obs, bool(fb.terminal),
                                        s.index)
                     if self.config.hindsight:
-                        self.observe_relabelled(s, fb)
+                        self.observe_relabelled(s, fb.step, from_point(fb.point_mass))
                 if fb.terminal or fb.truncated:
                     self.end_episode(s, fb)
                     return
@@ -295,33 +295,32 @@ class NafAgentNode(Node):
             self.agent.update()  # overlaps with the simulator stepping on the action just sent
             self.maybe_checkpoint()
 
-    def observe_relabelled(self, s: Stream, fb: StepFeedback):
-        """Hindsight replay, as the in-process trainer does it (MuscleEnv.relabel): the step
-        again, with the point mass's position as the target (muscle_sim_node.task)."""
+    def relabel(self, s: Stream, point_mass, step, goal=None, previous_point_mass=None):
+        """(obs, reward, terminal) of a step relabelled with another target, as the in-process
+        trainer's MuscleEnv.relabel does it (task.hindsight_transition, clipped to the box)."""
         lay = s.layout
-        target, r, terminal = hindsight_transition(from_point(fb.point_mass), fb.step,
-                                                   float(lay.success_threshold),
-                                                   float(lay.success_reward), lay.dimension)
-        h_obs = np.clip(target, *s.obs_box).astype(np.float32)
+        threshold = self.agent.success_threshold or float(lay.success_threshold)  # curriculum's
+        target, r, terminal = hindsight_transition(point_mass, step, threshold,
+                                                   float(lay.success_reward), lay.dimension,
+                                                   goal, previous_point_mass)
+        return np.clip(target, *s.obs_box).astype(np.float32), r, terminal
+
+    def observe_relabelled(self, s: Stream, step: int, point_mass: np.ndarray):
+        """Hindsight replay: the step again, with the point mass's position as the target;
+        with hindsight_future, kept for the episode-end copies."""
+        h_obs, r, terminal = self.relabel(s, point_mass, step)
         self.agent.observe_relabelled(h_obs, s.action, r, h_obs, terminal, s.index)
         if self.config.hindsight_future:
             if s.future is None:
                 s.future = FutureRelabeller(self.config.hindsight_future, seed=self.seed)
-            s.future.add(s.action, s.point_mass, from_point(fb.point_mass), fb.step)
+            s.future.add(s.action, s.point_mass, point_mass, step)
 
     def relabel_future(self, s: Stream, episode: int):
         """At a learned episode's end: its 'future' copies (naf_agent_node.hindsight)."""
         if s.future is None or not s.future.steps:
             return
-        lay = s.layout
-        threshold = self.agent.success_threshold or float(lay.success_threshold)  # curriculum's
-
-        def relabel(p, step, goal, prev):
-            target, r, terminal = hindsight_transition(
-                p, step, threshold, float(lay.success_reward),
-                lay.dimension, goal, prev)
-            return np.clip(target, *s.obs_box).astype(np.float32), r, terminal
-        for h_obs, a, r, terminal in s.future.relabelled(relabel, episode):
+        for h_obs, a, r, terminal in s.future.relabelled(
+                lambda p, step, goal, prev: self.relabel(s, p, step, goal, prev), episode):
             self.agent.observe_relabelled(h_obs, a, r, h_obs, terminal, s.index)
 
     def end_episode(self, s: Stream, fb: StepFeedback):
