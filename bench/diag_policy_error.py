@@ -1,0 +1,166 @@
+"""Where does a trained policy's final error come from? (diagnostic, docs/RESULTS.md section 2)
+
+    # error of a checkpoint's greedy policy by distance of the target from the rest point (with
+    # the total excitation it uses, and the static-optimisation solution's), and with mu's
+    # near-saturated outputs snapped to the action bounds
+    .venv/bin/python bench/diag_policy_error.py --env point2d_6 --checkpoint RUN/checkpoint_final.pt \
+        --compare-static
+    # capacity check: the same mu architecture fitted by plain regression to static-optimisation
+    # excitations (no RL), then evaluated the same way
+    .venv/bin/python bench/diag_policy_error.py --env point2d_6 --fit-static 4000
+
+Targets are the benchmark's test targets (reset seeds 10000..). The landing error is the
+distance after the first step, or at the episode's end if it lasts longer (at most 3 steps
+are taken: with one excitation held, P has settled by then). Distances in mm.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+EVAL_SEED = 10_000
+
+
+def landing_errors(env, policy, episodes):
+    """(targets (N,3) m, rest point (3,), final distances (N,) m, actions (N, n)) of a held
+    policy."""
+    targets, dists, rest, actions = [], [], None, []
+    for ep in range(episodes):
+        obs, info = env.reset(seed=EVAL_SEED + ep)
+        rest = np.asarray(info['point_mass'], dtype=np.float64) if rest is None else rest
+        targets.append(np.asarray(obs, dtype=np.float64)[:3])
+        a = policy(obs)
+        actions.append(np.asarray(a, dtype=np.float64))
+        for _ in range(3):
+            obs, _, term, trunc, info = env.step(a)
+            if term or trunc:
+                break
+        dists.append(float(info['distance']))
+    return np.array(targets), rest, np.array(dists), np.array(actions)
+
+
+def by_radius(targets, rest, dists, actions, static=None, edges_mm=(0, 10, 20, 30, 40, 60, 100)):
+    """RMSE per band of target distance from the rest point, with the policy's mean total
+    excitation (co-contraction) and, if given, that of the static-optimisation solution."""
+    r = np.linalg.norm(targets - rest, axis=1) * 1000
+    rows = []
+    for lo, hi in zip(edges_mm[:-1], edges_mm[1:]):
+        m = (r >= lo) & (r < hi)
+        if m.any():
+            row = {'radius_mm': f'{lo}-{hi}', 'n': int(m.sum()),
+                   'rmse_mm': float(np.sqrt(np.mean((dists[m] * 1000) ** 2))),
+                   'mean_total_excitation': float(actions[m].sum(axis=1).mean())}
+            if static is not None:
+                row['static_opt_total_excitation'] = float(static[m].sum(axis=1).mean())
+            rows.append(row)
+    return rows
+
+
+def rmse_mm(d):
+    return float(np.sqrt(np.mean((np.asarray(d) * 1000) ** 2)))
+
+
+def fit_static(env, n_targets, seed, epochs, overrides=(), lr=1e-3, lr_end=None):
+    """The mu architecture of config/agent.yaml fitted to static-optimisation labels."""
+    import torch
+    from muscle_sim_node.static_opt import StaticOptimizationController
+    from naf_agent_node.config import load_agent_config
+    cfg = load_agent_config(None, list(overrides))
+    ctl = StaticOptimizationController(env.unwrapped.layout)
+    xs, ys = [], []
+    for i in range(n_targets):
+        obs, _ = env.reset(seed=seed * 1_000_003 + i)
+        xs.append(np.asarray(obs, dtype=np.float64))
+        ys.append(np.asarray(ctl.excitation(np.asarray(obs, dtype=np.float64))))
+    low, high = env.observation_space.low, env.observation_space.high
+    centre, half = (high + low) / 2, np.maximum((high - low) / 2, 1e-12)
+    x = torch.tensor((np.array(xs) - centre) / half, dtype=torch.float32)
+    y = torch.tensor(np.array(ys), dtype=torch.float32)
+    torch.manual_seed(seed)
+    layers, prev = [], x.shape[1]
+    for h in cfg.hidden_mu:
+        layers += [torch.nn.Linear(prev, h), torch.nn.ReLU()]
+        prev = h
+    layers.append(torch.nn.Linear(prev, y.shape[1]))
+    net = torch.nn.Sequential(*layers)
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    m = cfg.mu_slope
+    total = epochs * ((x.shape[0] + 31) // 32)
+    sched = torch.optim.lr_scheduler.LambdaLR(   # linear decay lr -> lr_end, as the agent's
+        opt, lambda k: 1.0 if lr_end is None else 1.0 - (1.0 - lr_end / lr) * min(k / total, 1.0))
+    for _ in range(epochs):
+        perm = torch.randperm(x.shape[0])
+        for k in range(0, x.shape[0], 32):
+            idx = perm[k:k + 32]
+            loss = ((torch.sigmoid(m * net(x[idx])) - y[idx]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+
+    def policy(obs):
+        with torch.no_grad():
+            z = torch.tensor((np.asarray(obs, dtype=np.float64) - centre) / half,
+                             dtype=torch.float32)
+            return torch.sigmoid(m * net(z[None]))[0].numpy()
+    return policy
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('--env', default='point2d_6')
+    p.add_argument('--checkpoint', default=None)
+    p.add_argument('--fit-static', type=int, default=0, metavar='N',
+                   help='fit the mu architecture to N static-optimisation labels instead')
+    p.add_argument('--epochs', type=int, default=200)
+    p.add_argument('--lr', type=float, default=1e-3, help='Adam lr of --fit-static')
+    p.add_argument('--lr-end', type=float, default=None, help='linear lr decay to this')
+    p.add_argument('--set', action='append', default=[],
+                   help='agent config override for --fit-static (hidden_mu, mu_slope)')
+    p.add_argument('--episodes', type=int, default=300)
+    p.add_argument('--snap', type=float, default=0.03,
+                   help='mu outputs within this of a bound are snapped to it')
+    p.add_argument('--compare-static', action='store_true',
+                   help="also report the static-optimisation solution's total excitation")
+    p.add_argument('--seed', type=int, default=0)
+    args = p.parse_args(argv)
+    from naf_agent_node.envutil import make_env
+    env = make_env(args.env)
+    out = {'env': args.env, 'command': ' '.join(sys.argv)}
+    if args.checkpoint:
+        from naf_agent_node.agent import NAFAgent
+        agent = NAFAgent.load(args.checkpoint)
+        policy = lambda o: agent.act(o, explore=False)   # noqa: E731
+        out['source'] = args.checkpoint
+    elif args.fit_static:
+        policy = fit_static(env, args.fit_static, args.seed, args.epochs, args.set, args.lr, args.lr_end)
+        out['source'] = f'mu architecture fitted to {args.fit_static} static-opt labels ' + ' '.join(args.set)
+    else:
+        p.error('--checkpoint or --fit-static is required')
+    t, rest, d, acts = landing_errors(env, policy, args.episodes)
+    static = None
+    if args.compare_static:
+        from muscle_sim_node.static_opt import StaticOptimizationController
+        ctl = StaticOptimizationController(env.unwrapped.layout)
+        static = np.array([ctl.excitation(x) for x in t])
+    out['rmse_mm'] = rmse_mm(d)
+    out['by_radius'] = by_radius(t, rest, d, acts, static)
+    lo, hi = env.action_space.low, env.action_space.high
+
+    def snapped(o):
+        a = np.asarray(policy(o), dtype=np.float64)
+        a = np.where(a - lo < args.snap, lo, a)
+        return np.where(hi - a < args.snap, hi, a).astype(np.float32)
+    ds = landing_errors(env, snapped, args.episodes)[2]
+    out[f'rmse_snapped_{args.snap}_mm'] = rmse_mm(ds)
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == '__main__':
+    main()
