@@ -72,6 +72,7 @@ def fit_static(env, n_targets, seed, epochs, overrides=(), lr=1e-3, lr_end=None)
     from muscle_sim_node.static_opt import StaticOptimizationController
     from naf_agent_node.config import load_agent_config
     cfg = load_agent_config(None, list(overrides))
+    torch.set_num_threads(cfg.num_threads)
     ctl = StaticOptimizationController(env.unwrapped.layout)
     xs, ys = [], []
     for i in range(n_targets):
