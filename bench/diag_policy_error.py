@@ -5,6 +5,9 @@
     # near-saturated outputs snapped to the action bounds
     .venv/bin/python bench/diag_policy_error.py --env point2d_6 --checkpoint RUN/checkpoint_final.pt \
         --compare-static
+    # two seeds' policies averaged (ensemble) against each alone
+    .venv/bin/python bench/diag_policy_error.py --env point2d_6 --checkpoint RUN0/checkpoint_final.pt \
+        --checkpoint RUN1/checkpoint_final.pt
     # capacity check: the same mu architecture fitted by plain regression to static-optimisation
     # excitations (no RL), then evaluated the same way
     .venv/bin/python bench/diag_policy_error.py --env point2d_6 --fit-static 4000
@@ -116,7 +119,9 @@ def fit_static(env, n_targets, seed, epochs, overrides=(), lr=1e-3, lr_end=None)
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('--env', default='point2d_6')
-    p.add_argument('--checkpoint', default=None)
+    p.add_argument('--checkpoint', action='append', default=[],
+                   help='a checkpoint; given more than once, the policies\' actions are averaged '
+                        '(an ensemble: its gain tells seed-to-seed variance from common bias)')
     p.add_argument('--fit-static', type=int, default=0, metavar='N',
                    help='fit the mu architecture to N static-optimisation labels instead')
     p.add_argument('--epochs', type=int, default=200)
@@ -136,9 +141,15 @@ def main(argv=None):
     out = {'env': args.env, 'command': ' '.join(sys.argv)}
     if args.checkpoint:
         from naf_agent_node.agent import NAFAgent
-        agent = NAFAgent.load(args.checkpoint)
-        policy = lambda o: agent.act(o, explore=False)   # noqa: E731
+        agents = [NAFAgent.load(c) for c in args.checkpoint]
+
+        def policy(o):
+            return np.mean([ag.act(o, explore=False) for ag in agents], axis=0)
         out['source'] = args.checkpoint
+        if len(agents) > 1:   # each member alone, on the same targets
+            out['members_rmse_mm'] = [
+                rmse_mm(landing_errors(env, lambda o, ag=ag: ag.act(o, explore=False),
+                                       args.episodes)[2]) for ag in agents]
     elif args.fit_static:
         policy = fit_static(env, args.fit_static, args.seed, args.epochs, args.set, args.lr, args.lr_end)
         out['source'] = f'mu architecture fitted to {args.fit_static} static-opt labels ' + ' '.join(args.set)

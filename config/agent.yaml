@@ -33,6 +33,10 @@ learning:
   huber_delta: 1.0
   grad_clip: 0.0            # max global gradient norm, 0 = off
   updates_per_step: 1
+  policy_average: 0.0       # b > 0: greedy actions use mu of a Polyak average of the weights,
+                            # w_avg <- b_t w_avg + (1 - b_t) w per update, b_t = min(b, t/(t+5)):
+                            # about the last 20 % of the updates, at most 1/(1-b) of them
+                            # (0.99995: 20k). Exploration keeps the online mu. 0 = off
   backward: manual          # manual (hand-written gradients, ~2x faster) | autograd (reference)
 replay:                     # dual buffer: episode buffer -> back buffer at episode end
   hindsight: true           # store each step twice: as played, and relabelled with the point

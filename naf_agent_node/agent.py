@@ -224,6 +224,15 @@ class NAFAgent:
         self.target.load_state_dict(self.net.state_dict())
         for p in self.target.parameters():
             p.requires_grad_(False)
+        # Polyak-averaged copy for greedy acting (policy_average): the final error is mostly
+        # update noise (docs/RESULTS.md: averaging snapshots or seeds cut it), which averaging
+        # the weights removes at the cost of one fused lerp per update
+        self.avg = None
+        if cfg.policy_average > 0:
+            self.avg = FusedNAFNet(d, n, cfg)
+            self.avg.load_state_dict(self.net.state_dict())
+            for p in self.avg.parameters():
+                p.requires_grad_(False)
         self.optim = self._make_optim()
         self._bind_optim_state()
         self._rng = np.random.default_rng(self.seed)                        # OU noise
@@ -314,15 +323,21 @@ class NAFAgent:
         self._wd = [w.detach() for w in self.net.weights]
         self._bd = [b.detach() for b in self.net.biases]
 
-    def _refresh_views(self):
-        """numpy views (shared memory) of mu's block, for allocation-free acting."""
-        cols = self.net.mu_cols
+    def _mu_block_views(self, net: FusedNAFNet) -> list:
+        cols = net.mu_cols
         views = []
-        for i, (w, b) in enumerate(zip(self.net.weights, self.net.biases)):
+        for i, (w, b) in enumerate(zip(net.weights, net.biases)):
             wn, bn = w.detach().numpy(), b.detach().numpy()
             r = self.obs_dim if i == 0 else cols[i - 1]
             views.append((wn[:r, :cols[i]], bn[:cols[i]]))
-        self._mu_views = views
+        return views
+
+    def _refresh_views(self):
+        """numpy views (shared memory) of mu's block, for allocation-free acting."""
+        self._mu_views = self._mu_block_views(self.net)
+        self._greedy_views = (self._mu_block_views(self.avg) if self.avg is not None
+                              else self._mu_views)
+        self._avg_params = list(self.avg.parameters()) if self.avg is not None else []
         # V block of the TARGET net (rows: s only, also with l_input='as')
         hm = [w[0] for w in self.net.hidden_sizes]
         hv = [w[1] for w in self.net.hidden_sizes]
@@ -371,10 +386,20 @@ class NAFAgent:
         return c.lr + (c.lr_end - c.lr) * frac
 
     # -------------------------------------------------------------- acting
-    def mu(self, obs) -> np.ndarray:
-        """Greedy action mu(s) (float64, in [low, high]) computed in numpy."""
+    def average_rate(self, updates: int | None = None) -> float:
+        """b_t of the policy average after ``updates`` updates: min(b, t / (t + 5)). The
+        average's horizon 1 / (1 - b_t) grows as a fifth of the updates so far (it averages
+        roughly the last 20 % of training) until it reaches the configured b; with a constant
+        b the greedy policy would stay near the initial weights for the first ~1/(1 - b)
+        updates."""
+        t = self.updates if updates is None else updates
+        return min(self.config.policy_average, t / (t + 5.0))
+
+    def mu(self, obs, averaged: bool = False) -> np.ndarray:
+        """mu(s) of the online network (float64, in [low, high]) computed in numpy;
+        averaged=True: of the Polyak-averaged weights (policy_average; the online ones if off)."""
         x = self.normalize_obs(obs).reshape(-1)
-        views = self._mu_views
+        views = self._greedy_views if averaged else self._mu_views
         for w, b in views[:-1]:
             x = x @ w
             x += b
@@ -386,7 +411,7 @@ class NAFAgent:
     def act(self, obs, explore: bool, stream: int = 0) -> np.ndarray:
         if np.shape(obs)[-1:] != (self.obs_dim,):
             raise ValueError(f'obs of shape {np.shape(obs)}, expected ({self.obs_dim},)')
-        a = self.mu(obs)
+        a = self.mu(obs, averaged=not explore)
         if explore:
             c = self.config
             st = self._stream(stream)
@@ -689,6 +714,9 @@ class NAFAgent:
                            weight_decay=0.0, eps=c.adam_eps, maximize=False,
                            grad_scale=None, found_inf=None)
         self.updates += 1
+        if self._avg_params:
+            with torch.no_grad():
+                torch._foreach_lerp_(self._avg_params, params, 1.0 - self.average_rate())
         if c.target_update == 'steps':
             if self.updates % c.target_update_interval == 0:
                 self.hard_update_target()
@@ -733,6 +761,8 @@ class NAFAgent:
             'buffer_size': self.buffer_size if inc else 0,
             'buffer_pos': self._buf_pos if inc else 0,
         }
+        if self.avg is not None:
+            st['policy_average'] = self.avg.state_dict()
         if inc:
             st['buffer'] = self.buffer[:self.buffer_size].clone()
         return st
@@ -812,10 +842,15 @@ class NAFAgent:
             self.net.load_state_dict(st['net'])
             self.target.load_state_dict(st['target'])
             self.optim.load_state_dict(st['optim'])
-            for m, w in zip(self.net.masks(), self.net.weights):
-                if bool((w.detach()[m == 0] != 0).any()):
-                    raise CheckpointError(f'{path}: network weights do not have this '
-                                          f'configuration\'s block structure (different config?)')
+            if self.avg is not None:
+                # a checkpoint trained without averaging: start the average from its weights
+                self.avg.load_state_dict(st.get('policy_average', st['net']))
+            for net in (self.net,) if self.avg is None else (self.net, self.avg):
+                for m, w in zip(net.masks(), net.weights):
+                    if bool((w.detach()[m == 0] != 0).any()):
+                        raise CheckpointError(f'{path}: network weights do not have this '
+                                              f'configuration\'s block structure (different '
+                                              f'config?)')
             c = st['counters']
             self.total_steps, self.episodes, self.updates = (int(c['total_steps']),
                                                              int(c['episodes']), int(c['updates']))

@@ -55,6 +55,10 @@ class AgentConfig:
     huber_delta: float = 1.0
     grad_clip: float = 0.0           # max global grad norm (0 = off)
     updates_per_step: int = 1        # gradient steps per env step (trainer)
+    policy_average: float = 0.0      # > 0: greedy actions use mu of an exponential moving
+                                     # average of the weights, w_avg <- b_t w_avg + (1 - b_t) w
+                                     # per update, b_t = min(b, t / (t + 5)) (Polyak averaging);
+                                     # exploration uses the online mu
     backward: str = 'manual'         # 'manual' (hand-written gradients, fast) or 'autograd'
     hindsight: bool = False          # also store each step relabelled with the achieved position
                                      # as the target (needs an env relabel(info) hook)
@@ -124,6 +128,7 @@ class AgentConfig:
         need(self.backward in ('manual', 'autograd'), 'backward', "must be 'manual' or 'autograd'")
         need(self.updates_per_step >= 0, 'updates_per_step', 'must be >= 0')
         need(self.hindsight_future >= 0, 'hindsight_future', 'must be >= 0')
+        need(0.0 <= self.policy_average < 1.0, 'policy_average', 'must be in [0, 1) (0 = off)')
         need(self.buffer_capacity >= self.batch_size, 'buffer_capacity', 'must be >= batch_size')
         need(self.episode_buffer_capacity >= 1, 'episode_buffer_capacity', 'must be >= 1')
         need(self.target_update in ('episode', 'steps', 'soft'), 'target_update',

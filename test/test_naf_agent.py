@@ -336,3 +336,39 @@ def test_future_relabeller_uses_later_positions_only():
     seen_first, seen[:] = list(seen), []
     list(again.relabelled(relabel, episode=0))
     assert seen == seen_first                            # deterministic per (seed, episode)
+
+
+def test_policy_average_is_the_polyak_average_of_the_weights_and_survives_checkpoints(tmp_path):
+    beta = 0.9
+    cfg = AgentConfig(warmup_steps=20, batch_size=8, policy_average=beta)
+    ag = NAFAgent(3, 4, cfg, seed=2)
+    _fill(ag, 40, episode_len=20)                         # past warm-up
+    o = np.array([0.2, -0.1, 0.4])
+    # the rate warms up as t / (t + 5), capped by beta
+    assert ag.average_rate(0) == 0.0 and ag.average_rate(20) == 0.8
+    assert ag.average_rate(10_000) == beta
+    # one update, checked against the formula w_avg <- b_t w_avg + (1 - b_t) w
+    avg0 = [p.detach().clone() for p in ag.avg.parameters()]
+    ag.observe(o, ag.act(o, True), -1.0, o, False)
+    b_t = ag.average_rate(ag.updates + 1)
+    assert ag.update() is not None
+    for a0, a1, w in zip(avg0, ag.avg.parameters(), ag.net.parameters()):
+        torch.testing.assert_close(a1, b_t * a0 + (1 - b_t) * w.detach(), rtol=1e-6, atol=1e-7)
+    for m, w in zip(ag.avg.masks(), ag.avg.weights):     # still three separate networks
+        assert not bool((w[m == 0] != 0).any())
+    # greedy actions come from the average, exploration from the online network
+    assert np.allclose(ag.act(o, explore=False), ag.mu(o, averaged=True), atol=1e-6)
+    assert not np.allclose(ag.mu(o, averaged=True), ag.mu(o), atol=1e-6)
+    off = NAFAgent(3, 4, AgentConfig(warmup_steps=20, batch_size=8), seed=2)
+    _fill(off, 40, episode_len=20)
+    assert off.avg is None and np.array_equal(off.mu(o, averaged=True), off.mu(o))
+    # checkpoints keep the average; one saved without it starts the average from its weights
+    path = ag.save(tmp_path / 'avg.pt')
+    b = NAFAgent.load(path)
+    assert np.array_equal(b.act(o, explore=False), ag.act(o, explore=False))
+    plain = off.save(tmp_path / 'plain.pt')
+    c = NAFAgent(3, 4, cfg, seed=7)
+    c.load_state(plain)
+    assert np.allclose(c.act(o, explore=False), off.act(o, explore=False), atol=1e-6)
+    with pytest.raises(Exception, match='policy_average'):
+        AgentConfig(policy_average=1.0).validate()
