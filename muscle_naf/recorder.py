@@ -446,12 +446,14 @@ class EpisodeRecorder(Node):
             f'received per topic: {dict(sorted(self.received.items()))}; step_feedback lost: '
             f'{self.missed_steps} steps, {self.missed_episodes} whole episodes')
 
-    def drain(self, executor, max_seconds=2.0, idle_seconds=0.1):
+    def drain(self, executor, max_seconds=2.0, idle_seconds=0.5):
         """After a stop signal: take what the middleware already holds, then return.
 
         A topic is done when it delivered a message received after the signal (its reader
         queue is ordered, so everything received before was taken) or has been quiet for
-        idle_seconds; returns when every topic is done, or after max_seconds.
+        idle_seconds; returns when every topic is done, or after max_seconds. idle_seconds
+        was 0.1 s until a publisher descheduled on a loaded 2-core machine paused that long
+        right at the signal and 19 messages it had already published were lost.
         """
         start = time.monotonic()
         deadline = start + max_seconds
