@@ -25,6 +25,14 @@ sys.path.insert(0, str(ROOT))
 EVAL_SEED = 10_000
 
 
+def _to_every_member(name):
+    def call(self, *args, **kwargs):
+        for m in self.members:
+            getattr(m, name)(*args, **kwargs)
+    call.__name__ = name
+    return call
+
+
 class SharedReplay:
     """The learner interface Trainer drives, fanned out: member 0 acts, all members learn."""
 
@@ -38,21 +46,11 @@ class SharedReplay:
     def act(self, obs, explore, stream=0):
         return self.lead.act(obs, explore, stream)
 
-    def observe(self, *a, **k):
-        for m in self.members:
-            m.observe(*a, **k)
-
-    def observe_relabelled(self, *a, **k):
-        for m in self.members:
-            m.observe_relabelled(*a, **k)
-
-    def end_episode(self, *a, **k):
-        for m in self.members:
-            m.end_episode(*a, **k)
-
-    def discard_episode(self, *a, **k):
-        for m in self.members:
-            m.discard_episode(*a, **k)
+    # every member stores the same experience
+    observe = _to_every_member('observe')
+    observe_relabelled = _to_every_member('observe_relabelled')
+    end_episode = _to_every_member('end_episode')
+    discard_episode = _to_every_member('discard_episode')
 
     def update(self):
         out = None
