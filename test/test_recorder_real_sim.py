@@ -97,6 +97,10 @@ def test_recording_the_real_simulator(tmp_path):
             client.spin_until(lambda: client.feedback[-1].episode == episode + 1, 10,
                               'next episode')
         client.spin_for(0.5)
+        # compared up to the stop signal: while it drains, the recorder may also take a
+        # message the client no longer counts (the sim republishes its last feedback after
+        # feedback_timeout without an excitation)
+        t_s = time.time_ns()
         rec_out = stop(rec)
         assert rec.returncode == 0, rec_out
     except AssertionError as exc:
@@ -138,11 +142,11 @@ def test_recording_the_real_simulator(tmp_path):
             recorded[rel].append((t, key))
         # poses and markers are in the bag of the feedback they go with
         assert set(view_stamps) <= fb_stamps, bag.name
-    after = {rel: collections.Counter(k for t, k in items if t > t_b)
+    after = {rel: collections.Counter(k for t, k in items if t_b < t < t_s)
              for rel, items in recorded.items()}
-    want = {rel: collections.Counter(k for t, k in items if t > t_b)
+    want = {rel: collections.Counter(k for t, k in items if t_b < t < t_s)
             for rel, items in got.items()}
-    want['step_feedback'] = collections.Counter(k for t, k in fb_times if t > t_b)
+    want['step_feedback'] = collections.Counter(k for t, k in fb_times if t_b < t < t_s)
     print('\nreceived by the client after start-up / recorded:',
           {rel: (sum(want[rel].values()), sum(after[rel].values())) for rel in want})
     for rel in ('step_feedback', 'target_pose', 'point_mass_pose', 'muscle_markers'):
