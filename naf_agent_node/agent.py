@@ -224,9 +224,9 @@ class NAFAgent:
         self.target.load_state_dict(self.net.state_dict())
         for p in self.target.parameters():
             p.requires_grad_(False)
-        # Polyak-averaged copy for greedy acting (policy_average): the final error is mostly
-        # update noise (docs/RESULTS.md: averaging snapshots or seeds cut it), which averaging
-        # the weights removes at the cost of one fused lerp per update
+        # Polyak-averaged copy for greedy acting (policy_average), one fused lerp per update.
+        # Why: on point2d_6 much of the final error is update noise (averaged snapshots cut
+        # it); measured gain there 1.65 -> 1.48 mm, none on the other envs (docs/RESULTS.md 2b)
         self.avg = None
         if cfg.policy_average > 0:
             self.avg = FusedNAFNet(d, n, cfg)
