@@ -57,7 +57,7 @@ def by_radius(targets, rest, dists, actions, static=None, edges_mm=(0, 10, 20, 3
         m = (r >= lo) & (r < hi)
         if m.any():
             row = {'radius_mm': f'{lo}-{hi}', 'n': int(m.sum()),
-                   'rmse_mm': float(np.sqrt(np.mean((dists[m] * 1000) ** 2))),
+                   'rmse_mm': rmse_mm(dists[m]),
                    'mean_total_excitation': float(actions[m].sum(axis=1).mean())}
             if static is not None:
                 row['static_opt_total_excitation'] = float(static[m].sum(axis=1).mean())
@@ -65,8 +65,9 @@ def by_radius(targets, rest, dists, actions, static=None, edges_mm=(0, 10, 20, 3
     return rows
 
 
-def rmse_mm(d):
-    return float(np.sqrt(np.mean((np.asarray(d) * 1000) ** 2)))
+def rmse_mm(dists_m):
+    from naf_agent_node.evaluation import summarize_final_distances
+    return summarize_final_distances(dists_m)['rmse'] * 1000
 
 
 def fit_static(env, n_targets, seed, epochs, overrides=(), lr=1e-3, lr_end=None):

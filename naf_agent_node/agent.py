@@ -233,6 +233,7 @@ class NAFAgent:
             self.avg.load_state_dict(self.net.state_dict())
             for p in self.avg.parameters():
                 p.requires_grad_(False)
+        self._avg_params = list(self.avg.parameters()) if self.avg is not None else []
         self.optim = self._make_optim()
         self._bind_optim_state()
         self._rng = np.random.default_rng(self.seed)                        # OU noise
@@ -337,7 +338,6 @@ class NAFAgent:
         self._mu_views = self._mu_block_views(self.net)
         self._greedy_views = (self._mu_block_views(self.avg) if self.avg is not None
                               else self._mu_views)
-        self._avg_params = list(self.avg.parameters()) if self.avg is not None else []
         # V block of the TARGET net (rows: s only, also with l_input='as')
         hm = [w[0] for w in self.net.hidden_sizes]
         hv = [w[1] for w in self.net.hidden_sizes]

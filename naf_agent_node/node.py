@@ -235,6 +235,7 @@ class NafAgentNode(Node):
                 s.publisher.get_subscription_count() < self.excitation_subscribers:
             return  # not everyone listens yet; the simulator republishes the feedback
         obs = from_point(fb.target).astype(np.float32)
+        point_mass = from_point(fb.point_mass)
         if fb.episode == s.episode and fb.step == s.step and \
                 (s.target is None or np.array_equal(obs, s.target)):
             # A republished feedback: our excitation was lost, send it again.
@@ -266,7 +267,7 @@ class NafAgentNode(Node):
                     self.agent.observe(s.obs, s.action, fb.reward, obs, bool(fb.terminal),
                                        s.index)
                     if self.config.hindsight:
-                        self.observe_relabelled(s, fb.step, from_point(fb.point_mass))
+                        self.observe_relabelled(s, fb.step, point_mass)
                 if fb.terminal or fb.truncated:
                     self.end_episode(s, fb)
                     return
@@ -284,7 +285,7 @@ class NafAgentNode(Node):
         if self.train_clock is None:
             self.train_clock = (time.monotonic(), self.agent.total_steps)
         self.steps_acted += 1
-        s.step, s.obs, s.point_mass = fb.step, obs, from_point(fb.point_mass)
+        s.step, s.obs, s.point_mass = fb.step, obs, point_mass
         s.action = self.agent.act(obs, explore=learning, stream=s.index)
         out = MuscleExcitation(episode=fb.episode, step=fb.step, excitation=s.action.tolist())
         out.header.frame_id = FRAME_ID
