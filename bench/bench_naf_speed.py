@@ -1,7 +1,7 @@
 """NAF training speed: one gradient update per env step, in-process, one thread.
 
     .venv/bin/python bench/bench_naf_speed.py [--steps 3000] [--envs point2d_6 point2d_24]
-        [--profile] [--out runs/bench_results/speed.json]
+        [--profile] [--out runs/bench_results/speed.json] [--set key=value ...]
 
 Reports, per env:
   - env only: env.step() with random actions (steps/s): the simulator's own ceiling;
@@ -143,6 +143,8 @@ def main():
     p.add_argument('--envs', nargs='+', default=['point2d_6', 'point2d_24'])
     p.add_argument('--profile', action='store_true')
     p.add_argument('--out', default=None)
+    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                   help='override the shipped config of the full training loop')
     args = p.parse_args()
     results = {'torch': torch.__version__, 'threads': torch.get_num_threads(), 'envs': {}}
     for eid in args.envs:
@@ -157,7 +159,7 @@ def main():
             r[f'update_us_{bw}'], r[f'update_cpu_us_{bw}'] = time_updates(ag.update)
             r[f'act_us_{bw}'], r[f'act_cpu_us_{bw}'] = time_updates(
                 lambda: ag.act(np.zeros(d, np.float32), True))
-        ag = NAFAgent.for_env(env, load_agent_config(), seed=0)   # the shipped config
+        ag = NAFAgent.for_env(env, load_agent_config(None, args.set), seed=0)   # shipped config
         results['train_config'] = json.loads(ag.config.to_json())
         train_loop(env, ag, 300)     # warm-up (no updates yet)
         r['train_steps_per_s'], r['train_steps_per_cpu_s'] = train_loop(env, ag, args.steps)

@@ -9,7 +9,8 @@
 # Override from the command line: --set key=value (e.g. --set lr=0.001 --set hidden_mu=[64,64]).
 # Unknown keys, wrong types or out-of-range values are refused with a one-line message.
 network:
-  hidden_mu: [32, 32]       # mu(s): 2 hidden ReLU layers (paper; >2 layers did not converge)
+  hidden_mu: [64, 64]       # mu(s): 2 hidden ReLU layers (paper: 32 wide; >2 layers did not
+                            # converge). 64 wide: measured to help once hindsight_bc is on
   hidden_v: [32, 32]        # V(s)
   hidden_l: [32, 32]        # L(s); all three need the same number of layers (fused)
   mu_slope: 0.1             # m of the reduced-slope logistic 1/(1+exp(-m x)) on mu's output
@@ -44,6 +45,9 @@ replay:                     # dual buffer: episode buffer -> back buffer at epis
                             # terminal). Training only; the policy still sees just the target.
   hindsight_future: 4       # + 4 copies per step relabelled with positions reached later in the
                             # episode (HER 'future', k = 4), scored by the paper's reward
+  hindsight_bc: 1.0         # > 0: also regress mu onto (achieved position, action) pairs with
+                            # this weight (behaviour cloning of hindsight 'final' labels, one
+                            # pair per env step, a ring of buffer_capacity pairs). 0 = off
   buffer_capacity: 50000
   episode_buffer_capacity: 5000
 target:

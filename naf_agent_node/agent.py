@@ -183,15 +183,40 @@ class ThresholdCurriculum:
 # ----------------------------------------------------------------------------------------
 # Agent
 # ----------------------------------------------------------------------------------------
-class _Stream:
-    __slots__ = ('buf', 'length', 'steps', 'noise', 'spilled')
+def _ring_push(ring: np.ndarray, pos: int, size: int, rows: np.ndarray) -> tuple[int, int]:
+    """Append rows to a ring buffer (oldest overwritten); returns the new (pos, size)."""
+    k = rows.shape[0]
+    cap = ring.shape[0]
+    if k >= cap:
+        rows, k = rows[-cap:], cap
+    first = min(k, cap - pos)
+    ring[pos:pos + first] = rows[:first]
+    if first < k:
+        ring[:k - first] = rows[first:]
+    return (pos + k) % cap, min(cap, size + k)
 
-    def __init__(self, cap: int, width: int, act_dim: int):
+
+def _spill_half(staged: np.ndarray, length: int, push) -> int:
+    """Push the oldest half of a full episode buffer on (push(rows)) and shift the rest
+    down; returns how many rows left."""
+    half = length // 2 or 1
+    push(staged[:half])
+    staged[:length - half] = staged[half:length]
+    return half
+
+
+class _Stream:
+    __slots__ = ('buf', 'length', 'steps', 'noise', 'spilled', 'bc', 'bc_length')
+
+    def __init__(self, cap: int, width: int, act_dim: int, bc_width: int = 0):
         self.buf = np.zeros((cap, width), dtype=np.float32)
         self.length = 0      # rows held (env steps + relabelled copies)
         self.steps = 0       # env steps of the running episode
         self.noise = np.zeros(act_dim, dtype=np.float64)
         self.spilled = 0
+        # hindsight_bc: the running episode's (achieved position, action) pairs
+        self.bc = np.zeros((cap if bc_width else 0, bc_width), dtype=np.float32)
+        self.bc_length = 0
 
 
 class NAFAgent:
@@ -252,6 +277,12 @@ class NAFAgent:
         self._buf_np = self.buffer.numpy()
         self.buffer_size = 0
         self._buf_pos = 0
+        # hindsight_bc: back buffer of (normalised achieved position | action) pairs, one per
+        # env step, sampled like the replay (never the running episode's)
+        self.bc_buffer = torch.zeros(cfg.buffer_capacity if cfg.hindsight_bc > 0 else 0, d + n)
+        self._bc_np = self.bc_buffer.numpy()
+        self.bc_size = 0
+        self._bc_pos = 0
         self.streams: dict[int, _Stream] = {}
 
         self.total_steps = 0
@@ -356,8 +387,9 @@ class NAFAgent:
     def _stream(self, stream: int) -> _Stream:
         s = self.streams.get(stream)
         if s is None:
-            s = self.streams[stream] = _Stream(self.config.episode_buffer_capacity, self._w,
-                                               self.act_dim)
+            s = self.streams[stream] = _Stream(
+                self.config.episode_buffer_capacity, self._w, self.act_dim,
+                self._bc_np.shape[1] if self.config.hindsight_bc > 0 else 0)
         return s
 
     @property
@@ -436,14 +468,32 @@ class NAFAgent:
         the episode buffer like the real step (discarded with it) but is not an env step."""
         self._store(obs, action, reward, next_obs, terminal, stream)
 
+    def observe_achieved(self, achieved_obs, action, stream: int = 0):
+        """The last step's action with the observation of the target it reached (hindsight
+        'final'): with hindsight_bc > 0, mu is also regressed onto these pairs (a
+        behaviour-cloning term, as in goal-conditioned supervised learning). Why: the paper's
+        reward is flat inside d_thres, so Q says little about which action lands exactly; an
+        achieved position and the action that reached it is an exact label (the point mass
+        settles within a control period). No-op when hindsight_bc is 0."""
+        if self.config.hindsight_bc <= 0:
+            return
+        st = self._stream(stream)
+        if st.bc_length == st.bc.shape[0]:      # as in _store
+            st.bc_length -= _spill_half(st.bc, st.bc_length, self._push_bc)
+        row = st.bc[st.bc_length]
+        row[:self.obs_dim] = self.normalize_obs(achieved_obs)
+        row[self.obs_dim:] = (np.asarray(action, dtype=np.float64) - self.action_low) / self._scale
+        st.bc_length += 1
+
+    def _push_bc(self, rows: np.ndarray):
+        self._bc_pos, self.bc_size = _ring_push(self._bc_np, self._bc_pos, self.bc_size, rows)
+
     def _store(self, obs, action, reward, next_obs, terminal: bool, stream: int):
         st = self._stream(stream)
         if st.length == st.buf.shape[0]:
             # running episode longer than the episode buffer: spill its oldest half to the
             # back buffer (documented limitation; counted in st.spilled)
-            half = st.length // 2 or 1
-            self._push(st.buf[:half])
-            st.buf[:st.length - half] = st.buf[half:st.length]
+            half = _spill_half(st.buf, st.length, self._push)
             st.length -= half
             st.spilled += half
         row = st.buf[st.length]
@@ -456,23 +506,16 @@ class NAFAgent:
         st.length += 1
 
     def _push(self, rows: np.ndarray):
-        k = rows.shape[0]
-        cap = self.buffer.shape[0]
-        if k >= cap:
-            rows, k = rows[-cap:], cap
-        p = self._buf_pos
-        first = min(k, cap - p)
-        self._buf_np[p:p + first] = rows[:first]
-        if first < k:
-            self._buf_np[:k - first] = rows[first:]
-        self._buf_pos = (p + k) % cap
-        self.buffer_size = min(cap, self.buffer_size + k)
+        self._buf_pos, self.buffer_size = _ring_push(self._buf_np, self._buf_pos,
+                                                     self.buffer_size, rows)
 
     def end_episode(self, stream: int = 0, success: bool | None = None):
         st = self._stream(stream)
         if st.length:
             self._push(st.buf[:st.length])
-        st.length = st.steps = 0
+        if st.bc_length:
+            self._push_bc(st.bc[:st.bc_length])
+        st.length = st.steps = st.bc_length = 0
         st.noise[:] = self.config.ou_mu
         self.episodes += 1
         if self.config.target_update == 'episode':
@@ -482,7 +525,7 @@ class NAFAgent:
 
     def discard_episode(self, stream: int = 0):
         st = self._stream(stream)
-        st.length = st.steps = 0
+        st.length = st.steps = st.bc_length = 0
         st.noise[:] = self.config.ou_mu
 
     def episode_length(self, stream: int = 0) -> int:
@@ -579,25 +622,46 @@ class NAFAgent:
         y = b[:, d + n] + np.float32(c.gamma) * b[:, d + n + 1] * self.target_v(b[:, d + n + 2:])
         bt = torch.from_numpy(b)
         yt = torch.from_numpy(y)
+        bc = None
+        if c.hindsight_bc > 0 and self.bc_size >= c.batch_size:
+            bc = torch.from_numpy(self._bc_np[self._srng.integers(0, self.bc_size, c.batch_size)])
         if c.backward == 'manual':
-            grads, loss, q = self._manual_grads(bt[:, :d], bt[:, d:d + n], yt)
+            grads, loss, q = self._manual_grads(bt[:, :d], bt[:, d:d + n], yt, bc)
             return self._apply_grads(grads, loss, q)
         q, _, _, _ = self.q_terms(bt[:, :d], bt[:, d:d + n])
         if c.loss == 'mse':
             loss = torch.nn.functional.mse_loss(q, yt)
         else:
             loss = torch.nn.functional.huber_loss(q, yt, delta=c.huber_delta)
-        return self._apply(loss, q)
+        total = loss if bc is None else loss + c.hindsight_bc * self._bc_error(bc)
+        return self._apply(total, q, loss)
 
-    def _manual_grads(self, s: torch.Tensor, a: torch.Tensor, y: torch.Tensor):
+    def _bc_error(self, bc: torch.Tensor) -> torch.Tensor:
+        """mean ||mu(s) - a||^2 over (s | a) pairs, both normalised (autograd reference)."""
+        s = bc[:, :self.obs_dim]
+        if self.net.l_input_action:
+            s = torch.cat([s, torch.zeros(s.shape[0], self.act_dim)], 1)
+        mu = torch.sigmoid(self.net(s)[:, :self.act_dim] * self.config.mu_slope)
+        return (mu - bc[:, self.obs_dim:]).square().sum(1).mean()
+
+    def _manual_grads(self, s: torch.Tensor, a: torch.Tensor, y: torch.Tensor,
+                      bc: torch.Tensor | None = None):
         """Loss gradients of the fused net by hand (no autograd graph): ~half the ops' cost.
 
-        Same maths as ``q_terms`` + the loss; ``test_naf_model`` checks it against autograd.
+        Same maths as ``q_terms`` + the TD loss (+ hindsight_bc * ``_bc_error`` on the pairs
+        bc, run through the net as extra rows: in the gradients, not in the returned loss,
+        which stays the TD loss); ``test_naf_model`` checks it against autograd.
         """
         c = self.config
         n = self.act_dim
         ws, bs = self._wd, self._bd
         x = torch.cat([s, a], 1) if self.net.l_input_action else s
+        bsz = x.shape[0]
+        if bc is not None:   # mu sees s only, so zeros stand in for a in the 'as' input
+            s_bc = bc[:, :self.obs_dim]
+            if self.net.l_input_action:
+                s_bc = torch.cat([s_bc, torch.zeros(s_bc.shape[0], n)], 1)
+            x = torch.cat([x, s_bc], 0)
         hs = [x]
         last = len(ws) - 1
         for i in range(last):
@@ -605,7 +669,10 @@ class NAFAgent:
             hs.append(x)
         out = torch.addmm(bs[last], x, ws[last])
         # ---- head: Q = V - 1/2 ||L^T (a - mu)||^2
-        mu = torch.sigmoid(out[:, :n] * c.mu_slope)
+        mu_all = torch.sigmoid(out[:, :n] * c.mu_slope)
+        if bc is not None:
+            out = out[:bsz]
+        mu = mu_all[:bsz]
         v = out[:, n]
         raw = out[:, n + 1:]
         if c.l_preact_clip > 0:
@@ -636,7 +703,6 @@ class NAFAgent:
             v = torch.relu(v)
         q = torch.add(v, yv.square().sum(1), alpha=-0.5)
         e = q - y
-        bsz = e.shape[0]
         if c.loss == 'mse':
             loss = torch.dot(e, e) / bsz
             dq = e * (2.0 / bsz)
@@ -662,6 +728,13 @@ class NAFAgent:
         dout = torch.cat(parts, 1)
         if c.l_preact_clip > 0:
             dout[:, n + 1:] *= (raw.abs() <= c.l_preact_clip)
+        if bc is not None:   # hindsight_bc * mean ||mu - a||^2: gradient on mu's columns only
+            mu_bc = mu_all[bsz:]
+            nb = mu_bc.shape[0]
+            d_bc = torch.addcmul(mu_bc, mu_bc, mu_bc, value=-1.0).mul_(mu_bc - bc[:, self.obs_dim:])
+            d_bc = torch.nn.functional.pad(d_bc.mul_(2.0 * c.hindsight_bc * c.mu_slope / nb),
+                                           (0, dout.shape[1] - n))
+            dout = torch.cat([dout, d_bc], 0)
         # ---- MLP backward
         gw = [None] * len(ws)
         gb = [None] * len(ws)
@@ -675,12 +748,14 @@ class NAFAgent:
         grads = gw + gb
         return grads, loss, q
 
-    def _apply(self, loss: torch.Tensor, q: torch.Tensor) -> dict:
-        """Autograd path: backward, then the common guarded step."""
+    def _apply(self, total: torch.Tensor, q: torch.Tensor, loss: torch.Tensor | None = None
+               ) -> dict:
+        """Autograd path: backward of the total loss, then the common guarded step (which
+        reports the TD loss, if given apart)."""
         for p in self._params:
             p.grad = None
-        loss.backward()
-        return self._apply_grads([p.grad for p in self._params], loss, q)
+        total.backward()
+        return self._apply_grads([p.grad for p in self._params], total if loss is None else loss, q)
 
     def _apply_grads(self, grads, loss: torch.Tensor, q: torch.Tensor) -> dict:
         """Mask cross-block grads, non-finite guard, optional clipping, fused Adam, target."""
@@ -765,6 +840,9 @@ class NAFAgent:
             st['policy_average'] = self.avg.state_dict()
         if inc:
             st['buffer'] = self.buffer[:self.buffer_size].clone()
+            if self.bc_size:
+                st['bc_buffer'] = self.bc_buffer[:self.bc_size].clone()
+                st['bc_buffer_pos'] = self._bc_pos
         return st
 
     def save(self, path) -> pathlib.Path:
@@ -884,6 +962,18 @@ class NAFAgent:
                 self._push(buf.numpy())
                 if self.buffer_size == self.buffer.shape[0]:
                     self._buf_pos = int(st.get('buffer_pos', 0)) % self.buffer.shape[0]
+            # hindsight_bc pairs: restored when both sides use them (a checkpoint without
+            # them, or hindsight_bc turned on at resume, starts with an empty pair buffer)
+            self.bc_buffer.zero_()
+            self.bc_size, self._bc_pos = 0, 0
+            if 'bc_buffer' in st and self.bc_buffer.shape[0]:
+                bc = st['bc_buffer']
+                if bc.shape[1] != self.bc_buffer.shape[1]:
+                    raise CheckpointError(f'{path}: hindsight_bc pairs of width {bc.shape[1]}, '
+                                          f'expected {self.bc_buffer.shape[1]}')
+                self._push_bc(bc.numpy())
+                if self.bc_size == self.bc_buffer.shape[0]:
+                    self._bc_pos = int(st.get('bc_buffer_pos', 0)) % self.bc_size
         except CheckpointError:
             raise
         except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as e:

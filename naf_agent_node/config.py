@@ -59,6 +59,8 @@ class AgentConfig:
                                      # average of the weights, w_avg <- b_t w_avg + (1 - b_t) w
                                      # per update, b_t = min(b, t / (t + 5)) (Polyak averaging);
                                      # exploration uses the online mu
+    hindsight_bc: float = 0.0        # > 0: weight of a behaviour-cloning term on mu, fitted to
+                                     # (achieved position, action) pairs (needs hindsight)
     backward: str = 'manual'         # 'manual' (hand-written gradients, fast) or 'autograd'
     hindsight: bool = False          # also store each step relabelled with the achieved position
                                      # as the target (needs an env relabel(info) hook)
@@ -128,6 +130,9 @@ class AgentConfig:
         need(self.backward in ('manual', 'autograd'), 'backward', "must be 'manual' or 'autograd'")
         need(self.updates_per_step >= 0, 'updates_per_step', 'must be >= 0')
         need(self.hindsight_future >= 0, 'hindsight_future', 'must be >= 0')
+        need(self.hindsight_bc >= 0, 'hindsight_bc', 'must be >= 0 (0 = off)')
+        need(self.hindsight_bc == 0 or self.hindsight, 'hindsight_bc',
+             'needs hindsight=true (the pairs come from the hindsight relabelling)')
         need(0.0 <= self.policy_average < 1.0, 'policy_average', 'must be in [0, 1) (0 = off)')
         need(self.buffer_capacity >= self.batch_size, 'buffer_capacity', 'must be >= batch_size')
         need(self.episode_buffer_capacity >= 1, 'episode_buffer_capacity', 'must be >= 1')

@@ -311,6 +311,7 @@ class NafAgentNode(Node):
         with hindsight_future, kept for the episode-end copies."""
         h_obs, r, terminal = self.relabel(s, point_mass, step)
         self.agent.observe_relabelled(h_obs, s.action, r, h_obs, terminal, s.index)
+        self.agent.observe_achieved(h_obs, s.action, s.index)
         if self.config.hindsight_future:
             if s.future is None:
                 s.future = FutureRelabeller(self.config.hindsight_future, seed=self.seed)

@@ -122,6 +122,7 @@ class Trainer:
                 if relabel is not None:
                     h_obs, h_r, h_term = relabel(info)
                     agent.observe_relabelled(h_obs, a, h_r, h_obs, h_term)
+                    agent.observe_achieved(h_obs, a)
                     future.add(a, p_prev, info['point_mass'], info['step'])
                     p_prev = info['point_mass']
                 for _ in range(ups):

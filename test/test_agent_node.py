@@ -86,10 +86,12 @@ def test_node_stores_hindsight_copies_of_every_step(two_sim_run):
     assert agent.buffer_size == sum(2 * s + k * (s - 1) for s in lengths)
     d, n = agent.obs_dim, agent.act_dim
     start = 0
+    finals = []
     for s in lengths:
         block = rows[start:start + 2 * s + k * (s - 1)]
         start += len(block)
         real, copy, future = block[0:2 * s:2], block[1:2 * s:2], block[2 * s:]
+        finals.append(copy[:, :d + n])
         assert np.all(copy[:, d + n] == 5.0) and np.all(copy[:, d + n + 1] == 0.0)
         assert np.array_equal(real[:, d:d + n], copy[:, d:d + n])      # same excitation
         assert np.all(np.abs(copy[:, :d]) <= 1.0)                    # inside the box
@@ -101,6 +103,14 @@ def test_node_stores_hindsight_copies_of_every_step(two_sim_run):
             targets = {tuple(t) for t in copy[:, :d]}
             assert all(tuple(t) in targets for t in future[:, :d])
             assert set(np.unique(future[:, d + n + 1])) <= {0.0, 1.0}
+    # hindsight_bc: one (achieved position | excitation) pair per learned step, the 'final'
+    # copy's, episode by episode in the same order
+    if cfg.hindsight_bc > 0:
+        pairs = agent.bc_buffer[:agent.bc_size].numpy()
+        assert np.array_equal(pairs, np.concatenate(finals)[-len(pairs):])
+        assert agent.bc_size == min(sum(lengths), cfg.buffer_capacity)
+    else:
+        assert agent.bc_size == 0
 
 
 def test_evaluate_mode_loads_checkpoint_and_reports(two_sim_run, tmp_path):

@@ -372,3 +372,44 @@ def test_policy_average_is_the_polyak_average_of_the_weights_and_survives_checkp
     assert np.allclose(c.act(o, explore=False), off.act(o, explore=False), atol=1e-6)
     with pytest.raises(Exception, match='policy_average'):
         AgentConfig(policy_average=1.0).validate()
+
+
+def test_hindsight_bc_pairs_follow_the_dual_buffer_and_pull_mu_onto_them(tmp_path):
+    # hindsight_bc: (achieved position, action) pairs are staged per stream like the replay,
+    # reach the pair buffer only at episode end, are dropped with a discarded episode, are
+    # stored normalised (observation box -> [-1, 1], action bounds -> [0, 1]), survive a
+    # checkpoint, and the regression term moves mu towards the labelled action
+    cfg = AgentConfig(warmup_steps=0, batch_size=4, buffer_capacity=40, hindsight=True,
+                      hindsight_bc=1.0, lr=0.01)
+    ag = NAFAgent(2, 3, cfg, seed=0, action_low=-1.0, action_high=1.0,
+                  obs_low=[-0.1, -0.1], obs_high=[0.1, 0.1])
+    reached, label = np.array([0.05, -0.05]), np.array([0.5, -1.0, 1.0])
+    for ep in range(4):
+        for _ in range(3):
+            ag.observe(reached, label, 5.0, reached, False, stream=ep % 2)
+            ag.observe_achieved(reached, label, stream=ep % 2)
+            assert ag.bc_size == 3 * ep                      # running episode: not sampled
+        ag.end_episode(stream=ep % 2)
+        assert ag.bc_size == 3 * (ep + 1)
+    assert np.allclose(ag.bc_buffer[0].numpy(), [0.5, -0.5, 0.75, 0.0, 1.0])
+    ag.observe_achieved(reached, label)
+    ag.discard_episode()
+    ag.end_episode()
+    assert ag.bc_size == 12
+    # the pairs are sampled by update(): mu at the reached observation moves to the label
+    before = np.abs(ag.mu(reached) - label).sum()
+    for _ in range(300):
+        ag.update()
+    after = np.abs(ag.mu(reached) - label).sum()
+    assert after < 0.5 * before, (before, after)
+    # checkpoint round trip, and an agent without the term neither stores nor needs pairs
+    b = NAFAgent.load(ag.save(tmp_path / 'bc.pt'))
+    assert b.bc_size == ag.bc_size and torch.equal(b.bc_buffer[:b.bc_size],
+                                                   ag.bc_buffer[:ag.bc_size])
+    assert ag.update() == b.update()
+    off = NAFAgent(2, 3, AgentConfig(hindsight=True), seed=0)
+    off.observe_achieved(reached, label)
+    off.end_episode()
+    assert off.bc_size == 0 and 'bc_buffer' not in off.state_dict(include_buffer=True)
+    off.load_state(tmp_path / 'bc.pt')                     # pairs ignored, not an error
+    assert off.bc_size == 0

@@ -117,6 +117,7 @@ def test_overrides_parsed_to_field_types():
     ('gamma=1.5', 'gamma'), ('lr=-1', 'lr'), ('target_update=sometimes', 'target_update'),
     ('hidden_mu=[32, -1]', 'hidden_mu'), ('curriculum=maybe', 'true/false'), ('lr', 'key=value'),
     ('hidden_l=[32, 32, 32]', 'same number of layers'), ('lr=.nan', 'finite'),
+    ('hindsight_bc=-1', 'hindsight_bc'), ('hindsight_bc=1', 'needs hindsight=true'),
 ])
 def test_config_errors_are_clear(override, words):
     with pytest.raises(ConfigError) as e:
@@ -148,21 +149,25 @@ def test_config_file_errors(tmp_path):
                                 dict(loss='huber', huber_delta=0.3), dict(l_preact_clip=0.05), dict(l_scale=7.0, l_diag='exp'),
                                 dict(hidden_mu=[8, 16], hidden_v=[16, 8], hidden_l=[12, 20])])
 @pytest.mark.parametrize('n', [1, 6])
-def test_manual_gradients_match_autograd(kw, n):
-    ag = NAFAgent(3, n, AgentConfig(**kw), seed=2)
+@pytest.mark.parametrize('with_bc', [False, True])
+def test_manual_gradients_match_autograd(kw, n, with_bc):
+    # with_bc: + hindsight_bc * mean ||mu(s) - a||^2 on 24 extra (s | a) pairs
+    ag = NAFAgent(3, n, AgentConfig(**kw, hindsight=True, hindsight_bc=0.7), seed=2)
     g = torch.Generator().manual_seed(0)
     s = torch.rand(32, 3, generator=g) * 0.2 - 0.1
     a = torch.rand(32, n, generator=g)
     y = torch.randn(32, generator=g) * 3
-    grads, loss_m, q_m = ag._manual_grads(s, a, y)
+    bc = torch.rand(24, 3 + n, generator=g) if with_bc else None
+    grads, loss_m, q_m = ag._manual_grads(s, a, y, bc)
     q, _, _, _ = ag.q_terms(s, a)
     if ag.config.loss == 'mse':
         loss = torch.nn.functional.mse_loss(q, y)
     else:
         loss = torch.nn.functional.huber_loss(q, y, delta=ag.config.huber_delta)
+    total = loss + 0.7 * ag._bc_error(bc) if with_bc else loss
     for p in ag.net.parameters():
         p.grad = None
-    loss.backward()
+    total.backward()
     assert torch.allclose(loss_m, loss.detach(), rtol=1e-5, atol=1e-6)
     assert torch.allclose(q_m, q.detach(), rtol=1e-5, atol=1e-6)
     for gm, p in zip(grads, ag.net.parameters()):
