@@ -977,7 +977,9 @@ class NAFAgent:
         except CheckpointError:
             raise
         except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as e:
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            # torch's state_dict errors put the reason (e.g. a size mismatch) on line 2
+            first = ' '.join(x.strip() for x in str(e).strip().splitlines()[:2]) \
+                if str(e).strip() else type(e).__name__
             raise CheckpointError(f'{path}: checkpoint does not fit this agent: {first[:300]}'
                                   ) from None
         self._bind_optim_state()
