@@ -11,6 +11,11 @@
     # capacity check: the same mu architecture fitted by plain regression to static-optimisation
     # excitations (no RL), then evaluated the same way
     .venv/bin/python bench/diag_policy_error.py --env point2d_6 --fit-static 4000
+    # hindsight_bc pairs of a checkpoint: where do the label excitations and mu(P) land,
+    # measured from rest, for sampled (achieved position P, excitation) pairs; with
+    # --fit-pairs a fresh mu is also fitted to all the checkpoint's pairs by plain regression
+    .venv/bin/python bench/diag_policy_error.py --env point3d_8 --checkpoint RUN/checkpoint_final.pt \
+        --pair-check 300 [--fit-pairs --epochs 20]
 
 Targets are the benchmark's test targets (reset seeds 10000..). The landing error is the
 distance after the first step, or at the episode's end if it lasts longer (at most 3 steps
@@ -72,11 +77,7 @@ def rmse_mm(dists_m):
 
 def fit_static(env, n_targets, seed, epochs, overrides=(), lr=1e-3, lr_end=None):
     """The mu architecture of config/agent.yaml fitted to static-optimisation labels."""
-    import torch
     from muscle_sim_node.static_opt import StaticOptimizationController
-    from naf_agent_node.config import load_agent_config
-    cfg = load_agent_config(None, list(overrides))
-    torch.set_num_threads(cfg.num_threads)
     ctl = StaticOptimizationController(env.unwrapped.layout)
     xs, ys = [], []
     for i in range(n_targets):
@@ -85,8 +86,20 @@ def fit_static(env, n_targets, seed, epochs, overrides=(), lr=1e-3, lr_end=None)
         ys.append(np.asarray(ctl.excitation(np.asarray(obs, dtype=np.float64))))
     low, high = env.observation_space.low, env.observation_space.high
     centre, half = (high + low) / 2, np.maximum((high - low) / 2, 1e-12)
-    x = torch.tensor((np.array(xs) - centre) / half, dtype=torch.float32)
-    y = torch.tensor(np.array(ys), dtype=torch.float32)
+    return fit_mu((np.array(xs) - centre) / half, np.array(ys), seed, epochs, overrides, lr,
+                  lr_end, lambda obs: (np.asarray(obs, dtype=np.float64) - centre) / half)
+
+
+def fit_mu(x, y, seed, epochs, overrides=(), lr=1e-3, lr_end=None, scale=None):
+    """A fresh mu of config/agent.yaml's architecture (hidden_mu, logistic slope) fitted by
+    plain regression to excitations y (N, n) at scaled observations x (N, d); returns a
+    policy obs -> excitation (scale: obs -> x's scaling)."""
+    import torch
+    from naf_agent_node.config import load_agent_config
+    cfg = load_agent_config(None, list(overrides))
+    torch.set_num_threads(cfg.num_threads)
+    x = torch.tensor(np.asarray(x), dtype=torch.float32)
+    y = torch.tensor(np.asarray(y), dtype=torch.float32)
     torch.manual_seed(seed)
     layers, prev = [], x.shape[1]
     for h in cfg.hidden_mu:
@@ -111,10 +124,35 @@ def fit_static(env, n_targets, seed, epochs, overrides=(), lr=1e-3, lr_end=None)
 
     def policy(obs):
         with torch.no_grad():
-            z = torch.tensor((np.asarray(obs, dtype=np.float64) - centre) / half,
-                             dtype=torch.float32)
+            z = torch.tensor(scale(obs), dtype=torch.float32)
             return torch.sigmoid(m * net(z[None]))[0].numpy()
     return policy
+
+
+def pair_check(env, agent, n, seed=0, policy=None):
+    """Sampled hindsight_bc pairs (P, a) of an agent: RMSE (mm) from P of where the label a
+    lands from rest, and of where mu(P) lands (or policy(P)); mean |mu(P) - a| per muscle."""
+    if not agent.bc_size:
+        raise SystemExit('the checkpoint holds no hindsight_bc pairs (hindsight_bc off, or '
+                         'saved with checkpoint_buffer=false)')
+    task, d = env.unwrapped.task, agent.obs_dim
+    pairs = agent.bc_buffer[np.random.default_rng(seed).integers(0, agent.bc_size, n)].numpy()
+    targets = pairs[:, :d] / agent._obs_inv_half + agent._obs_centre
+    labels = pairs[:, d:] * agent._scale + agent.action_low
+
+    def land(a, target):
+        task.reset(np.asarray(target, dtype=np.float64))
+        for _ in range(3):
+            r = task.step(a)
+            if r.done:
+                break
+        return r.distance
+    policy = policy or (lambda o: agent.act(o, explore=False))
+    mus = np.array([policy(t) for t in targets])
+    return {'pairs': n,
+            'label_landing_rmse_mm': rmse_mm([land(a, t) for a, t in zip(labels, targets)]),
+            'mu_landing_rmse_mm': rmse_mm([land(m, t) for m, t in zip(mus, targets)]),
+            'mean_abs_mu_minus_label': float(np.abs(mus - labels).mean())}
 
 
 def main(argv=None):
@@ -135,6 +173,11 @@ def main(argv=None):
                    help='mu outputs within this of a bound are snapped to it')
     p.add_argument('--compare-static', action='store_true',
                    help="also report the static-optimisation solution's total excitation")
+    p.add_argument('--pair-check', type=int, default=0, metavar='N',
+                   help='with one --checkpoint: check N of its hindsight_bc pairs (pair_check)')
+    p.add_argument('--fit-pairs', action='store_true',
+                   help="with --pair-check: evaluate a fresh mu fitted to all the checkpoint's "
+                        'pairs instead of the checkpoint itself')
     p.add_argument('--seed', type=int, default=0)
     args = p.parse_args(argv)
     from naf_agent_node.envutil import make_env
@@ -147,6 +190,17 @@ def main(argv=None):
         def policy(o):
             return np.mean([ag.act(o, explore=False) for ag in agents], axis=0)
         out['source'] = args.checkpoint
+        if args.pair_check:
+            if len(agents) != 1:
+                p.error('--pair-check takes one --checkpoint')
+            out['pair_check'] = pair_check(env, agents[0], args.pair_check, args.seed)
+            if args.fit_pairs:
+                ag = agents[0]
+                pairs = ag.bc_buffer[:ag.bc_size].numpy()
+                policy = fit_mu(pairs[:, :ag.obs_dim], pairs[:, ag.obs_dim:], args.seed,
+                                args.epochs, args.set, args.lr, args.lr_end, ag.normalize_obs)
+                out['source'] = f'mu fitted to the {ag.bc_size} pairs of {args.checkpoint[0]}'
+                out['pair_check_fitted'] = pair_check(env, ag, args.pair_check, args.seed, policy)
         if len(agents) > 1:   # each member alone, on the same targets
             out['members_rmse_mm'] = [
                 rmse_mm(landing_errors(env, lambda o, ag=ag: ag.act(o, explore=False),

@@ -37,6 +37,12 @@ EPISODE_TAGGED = {
 }
 PENDING_LIMIT = 10000  # untagged messages kept while no episode has been seen yet
 HOLD_S = 0.05  # untagged messages wait this long for the step_feedback they go with
+# Reader history per recorded stream topic. DDS acknowledges a sample once it is in this
+# history, so the writer's depth does not protect a recorder that stalls (a bag closing, a
+# descheduled process): its own history must hold the backlog. 1000 lost 0.3 % of the
+# step_feedback in the main job (docs/NODES.md); 20000 is ~20 s of the stack's traffic per
+# topic at training speed, a few MB.
+STREAM_DEPTH = 20000
 
 
 def header_stamp(type_name: str, data: bytes, header_first=frozenset()):
@@ -203,7 +209,7 @@ class EpisodeRecorder(Node):
             return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                               reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=STREAM_DEPTH,
                           reliability=(ReliabilityPolicy.RELIABLE if reliable
                                        else ReliabilityPolicy.BEST_EFFORT),
                           durability=DurabilityPolicy.VOLATILE)
