@@ -12,7 +12,8 @@ Reports, per env:
                   kernel called directly, autograd backward (backward=autograd);
       manual   -- the same with hand-written gradients (backward=manual, the default);
   - full training loop: naf_agent_node.train.Trainer itself (act + env.step + observe +
-    hindsight copies + update + curriculum) in steps/s, with the shipped config/agent.yaml.
+    hindsight copies + update + curriculum) in steps/s, with the shipped config/agent.yaml
+    (or with --set overrides), then that agent's update alone (update_us_shipped).
 With --profile, the torch.profiler top ops of naive vs manual are printed ("before/after").
 """
 from __future__ import annotations
@@ -163,6 +164,8 @@ def main():
         results['train_config'] = json.loads(ag.config.to_json())
         train_loop(env, ag, 300)     # warm-up (no updates yet)
         r['train_steps_per_s'], r['train_steps_per_cpu_s'] = train_loop(env, ag, args.steps)
+        # the shipped config's own update (its μ width, hindsight_bc), on the loop's buffer
+        r['update_us_shipped'], r['update_cpu_us_shipped'] = time_updates(ag.update)
         r['load_average'] = list(__import__('os').getloadavg())
         r['train_steps'] = args.steps
         results['envs'][eid] = r

@@ -1,16 +1,21 @@
 # NAF agent hyper-parameters: ONE set for every environment (the paper did the same).
-# These are the benchmark's settings (docs/RESULTS.md): the paper's values plus three additions,
+# These are the benchmark's settings (docs/RESULTS.md): the paper's values plus five changes,
 # each measured to help: observations scaled to [-1, 1], hindsight relabelling ('final' +
-# 4 'future' copies per step) and a linear lr decay. The d_thres curriculum is available but
+# 4 'future' copies per step), a linear lr decay, a regression of mu onto (achieved position,
+# excitation) pairs (hindsight_bc) and a 128-wide mu. The d_thres curriculum is available but
 # off (no consistent gain once hindsight was on). The paper's reference configuration is
-#   --set obs_normalize=false --set hindsight=false --set lr_end=0
+#   --set obs_normalize=false --set hindsight=false --set lr_end=0 --set hindsight_bc=0
+#   --set 'hidden_mu=[32,32]'
+# The session-3 config (faster: 1130 instead of 721 steps/s on point2d_6, less precise) is
+#   --set hindsight_bc=0 --set 'hidden_mu=[32,32]'
 # Read by `python -m naf_agent_node.train` and by the ROS agent node (naf_agent_node).
 # Sections are for reading only: they are flattened, so every key is unique across them.
 # Override from the command line: --set key=value (e.g. --set lr=0.001 --set hidden_mu=[64,64]).
 # Unknown keys, wrong types or out-of-range values are refused with a one-line message.
 network:
-  hidden_mu: [64, 64]       # mu(s): 2 hidden ReLU layers (paper: 32 wide; >2 layers did not
-                            # converge). 64 wide: measured to help once hindsight_bc is on
+  hidden_mu: [128, 128]     # mu(s): 2 hidden ReLU layers (paper: 32 wide; >2 layers did not
+                            # converge). 128 wide: measured to help once hindsight_bc is on
+                            # (docs/RESULTS.md 2c); costs speed (--set 'hidden_mu=[32,32]')
   hidden_v: [32, 32]        # V(s)
   hidden_l: [32, 32]        # L(s); all three need the same number of layers (fused)
   mu_slope: 0.1             # m of the reduced-slope logistic 1/(1+exp(-m x)) on mu's output
