@@ -231,9 +231,13 @@ class NafAgentNode(Node):
                                    f'({back:.2f} s after it was declared gone)')
         if self.agent is None or s.layout is None or self.finished:
             return
-        if s.episode < 0 and now - self.started < 10.0 and \
-                s.publisher.get_subscription_count() < self.excitation_subscribers:
-            return  # not everyone listens yet; the simulator republishes the feedback
+        if s.episode < 0 and now - self.started < 10.0 and (
+                s.publisher.get_subscription_count() < self.excitation_subscribers
+                or any(o.layout is None for o in self.streams)):
+            # Not everyone listens yet, or not every simulator is up (one that starts late
+            # would get only a small share of a short run): the simulator republishes the
+            # feedback, and after 10 s the agent starts with whoever is there.
+            return
         obs = from_point(fb.target).astype(np.float32)
         point_mass = from_point(fb.point_mass)
         if fb.episode == s.episode and fb.step == s.step and \
