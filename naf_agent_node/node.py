@@ -143,6 +143,7 @@ class NafAgentNode(Node):
 
         self.evaluating = self.mode == 'evaluate'
         self.eval_distances: list[float] = []
+        self.eval_skipped = 0   # evaluation episodes not counted (old d_thres)
         self.eval_successes: list[bool] = []
         self.finished = False
         self.last_checkpoint_step = 0
@@ -349,8 +350,14 @@ class NafAgentNode(Node):
                                    f'{fb.distance:.6f}', int(fb.terminal), self.agent.total_steps])
         self.episode_log.flush()  # once per episode: a killed run keeps its log
         self.recent.append((float(fb.distance), bool(fb.terminal)))
-        if self.evaluating and s.skip_eval_episode:
+        # The new d_thres reaches the simulator on its own topic, so it may still end an
+        # episode or two with the old one. Such an episode shows it: a success farther than
+        # the layout's d_thres. Every other episode ends as it would under the new threshold.
+        stale = self.evaluating and s.layout is not None and fb.terminal and \
+            fb.distance > s.layout.success_threshold * (1 + 1e-6) + 1e-9
+        if self.evaluating and (s.skip_eval_episode or stale):
             s.skip_eval_episode = False
+            self.eval_skipped += 1
         elif self.evaluating:
             self.eval_distances.append(float(fb.distance))
             self.eval_successes.append(bool(fb.terminal))
@@ -393,6 +400,7 @@ class NafAgentNode(Node):
     def finish_evaluation(self):
         threshold = self.streams[0].layout.success_threshold
         stats = summarize_final_distances(self.eval_distances, threshold)
+        stats['skipped_episodes'] = self.eval_skipped   # ran (partly) with the old d_thres
         (self.run_dir / 'evaluation.json').write_text(json.dumps(stats, indent=2))
         self.get_logger().info(
             f"evaluation over {stats['n']} episodes: RMSE {stats['rmse'] * 1000:.2f} mm, "

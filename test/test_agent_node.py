@@ -220,8 +220,14 @@ def test_evaluation_after_training_uses_the_layouts_threshold(tmp_path):
     rows = read_csv_rows(tmp_path / 'episodes_train.csv')
     train = [r for r in rows if r[0] == 'train']
     evaluate = [r for r in rows if r[0] == 'evaluate']
-    assert json.loads((tmp_path / 'evaluation.json').read_text())['n'] == 3
-    assert len(evaluate) == 4  # one skipped: it started before the threshold was restored
-    # Training episodes succeeded at up to 20 mm; counted evaluation episodes only at 5 mm.
+    stats = json.loads((tmp_path / 'evaluation.json').read_text())
+    assert stats['n'] == 3
+    # Not counted: the episode running when the evaluation began, and any the simulator still
+    # ended with the old threshold (a success beyond 5 mm: the new d_thres travels on its own
+    # topic and may arrive an episode late). Those are the only successes beyond 5 mm.
+    stale = [r for r in evaluate[1:] if int(r[6]) and float(r[5]) > 0.005]
+    assert len(evaluate) == 4 + len(stale), evaluate
+    assert evaluate[1:1 + len(stale)] == stale, evaluate   # late, then never again
+    assert stats['skipped_episodes'] == 1 + len(stale)
+    # Training episodes succeeded at up to 20 mm
     assert any(int(r[6]) and 0.005 < float(r[5]) <= 0.02 for r in train), train
-    assert all(float(r[5]) <= 0.005 for r in evaluate[1:] if int(r[6])), evaluate
