@@ -1,13 +1,14 @@
 # NAF agent hyper-parameters: ONE set for every environment (the paper did the same).
-# These are the benchmark's settings (docs/RESULTS.md): the paper's values plus five changes,
+# These are the benchmark's settings (docs/RESULTS.md): the paper's values plus six changes,
 # each measured to help: observations scaled to [-1, 1], hindsight relabelling ('final' +
 # 4 'future' copies per step), a linear lr decay, a regression of mu onto (achieved position,
-# excitation) pairs (hindsight_bc) and a 128-wide mu. The d_thres curriculum is available but
+# excitation) pairs (hindsight_bc), a 128-wide mu, and the OU sigma annealed to 0.02 over 50k
+# steps (paper: to 0.05 over the run). The d_thres curriculum is available but
 # off (no consistent gain once hindsight was on). The paper's reference configuration is
 #   --set obs_normalize=false --set hindsight=false --set lr_end=0 --set hindsight_bc=0
-#   --set 'hidden_mu=[32,32]'
+#   --set 'hidden_mu=[32,32]' --set ou_sigma_end=0.05 --set ou_anneal_steps=100000
 # The session-3 config (faster: 1130 instead of 721 steps/s on point2d_6, less precise) is
-#   --set hindsight_bc=0 --set 'hidden_mu=[32,32]'
+#   --set hindsight_bc=0 --set 'hidden_mu=[32,32]' --set ou_sigma_end=0.05 --set ou_anneal_steps=100000
 # Read by `python -m naf_agent_node.train` and by the ROS agent node (naf_agent_node).
 # Sections are for reading only: they are flattened, so every key is unique across them.
 # Override from the command line: --set key=value (e.g. --set lr=0.001 --set hidden_mu=[64,64]).
@@ -63,8 +64,9 @@ exploration:                # Ornstein-Uhlenbeck noise on mu's output, reset eve
   ou_theta: 0.35
   ou_mu: 0.0
   ou_sigma_start: 0.35
-  ou_sigma_end: 0.05
-  ou_anneal_steps: 100000   # linear annealing of sigma over this many env steps
+  ou_sigma_end: 0.02        # paper 0.05; 0.02 over 50k steps measured better on all four envs
+  ou_anneal_steps: 50000    # (docs/RESULTS.md 2c): quieter late data = more consistent
+                            # hindsight_bc pairs. Linear annealing over this many env steps
   ou_dt: 0.1
 curriculum:                 # d_thres curriculum (paper's discussion): the env applies it
   curriculum: false         # on: shrink d_thres x0.8 when 90 % of 100 episodes succeed

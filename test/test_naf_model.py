@@ -100,7 +100,11 @@ def test_default_yaml_loads_and_matches_paper():
     cfg = load_agent_config()
     assert cfg.lr == 0.01 and cfg.gamma == 0.99 and cfg.batch_size == 32
     assert cfg.warmup_steps == 200 and cfg.buffer_capacity == 50000
-    assert cfg.ou_theta == 0.35 and cfg.ou_sigma_start == 0.35 and cfg.ou_sigma_end == 0.05
+    assert cfg.ou_theta == 0.35 and cfg.ou_sigma_start == 0.35
+    # the shipped deviations from the paper (docs/RESULTS.md 2c): sigma ends at 0.02 (paper
+    # 0.05) after 50k steps; the paper's values stay one --set away
+    assert cfg.ou_sigma_end == 0.02 and cfg.ou_anneal_steps == 50000
+    assert AgentConfig().ou_sigma_end == 0.05
     assert cfg.mu_slope == 0.1 and cfg.target_update == 'episode'
 
 
