@@ -636,12 +636,17 @@ class NAFAgent:
         total = loss if bc is None else loss + c.hindsight_bc * self._bc_error(bc)
         return self._apply(total, q, loss)
 
-    def _bc_error(self, bc: torch.Tensor) -> torch.Tensor:
-        """mean ||mu(s) - a||^2 over (s | a) pairs, both normalised (autograd reference)."""
+    def _pair_input(self, bc: torch.Tensor) -> torch.Tensor:
+        """The net's input for (s | a) pairs: s, with zeros standing in for a in the 'as'
+        input (only L's block sees a; the pairs train mu)."""
         s = bc[:, :self.obs_dim]
         if self.net.l_input_action:
             s = torch.cat([s, torch.zeros(s.shape[0], self.act_dim)], 1)
-        mu = torch.sigmoid(self.net(s)[:, :self.act_dim] * self.config.mu_slope)
+        return s
+
+    def _bc_error(self, bc: torch.Tensor) -> torch.Tensor:
+        """mean ||mu(s) - a||^2 over (s | a) pairs, both normalised (autograd reference)."""
+        mu = torch.sigmoid(self.net(self._pair_input(bc))[:, :self.act_dim] * self.config.mu_slope)
         return (mu - bc[:, self.obs_dim:]).square().sum(1).mean()
 
     def _manual_grads(self, s: torch.Tensor, a: torch.Tensor, y: torch.Tensor,
@@ -657,11 +662,8 @@ class NAFAgent:
         ws, bs = self._wd, self._bd
         x = torch.cat([s, a], 1) if self.net.l_input_action else s
         bsz = x.shape[0]
-        if bc is not None:   # mu sees s only, so zeros stand in for a in the 'as' input
-            s_bc = bc[:, :self.obs_dim]
-            if self.net.l_input_action:
-                s_bc = torch.cat([s_bc, torch.zeros(s_bc.shape[0], n)], 1)
-            x = torch.cat([x, s_bc], 0)
+        if bc is not None:
+            x = torch.cat([x, self._pair_input(bc)], 0)
         hs = [x]
         last = len(ws) - 1
         for i in range(last):
@@ -669,10 +671,9 @@ class NAFAgent:
             hs.append(x)
         out = torch.addmm(bs[last], x, ws[last])
         # ---- head: Q = V - 1/2 ||L^T (a - mu)||^2
-        mu_all = torch.sigmoid(out[:, :n] * c.mu_slope)
-        if bc is not None:
-            out = out[:bsz]
-        mu = mu_all[:bsz]
+        mu_all = mu = torch.sigmoid(out[:, :n] * c.mu_slope)
+        if bc is not None:   # the pair rows' mu is used below; the head sees the batch only
+            out, mu = out[:bsz], mu_all[:bsz]
         v = out[:, n]
         raw = out[:, n + 1:]
         if c.l_preact_clip > 0:
