@@ -154,6 +154,7 @@ def main():
         r = {'obs_dim': d, 'act_dim': n}
         r['env_only_steps_per_s'], r['env_only_steps_per_cpu_s'] = env_only(env, args.steps)
         naive = NaiveNAF(d, n)
+        torch.set_flush_denormal(False)   # the textbook "before" (the agents' update sets it)
         r['update_us_naive'], r['update_cpu_us_naive'] = time_updates(naive.update)
         for bw in ('autograd', 'manual'):
             ag = _filled_agent(d, n, bw, lo, hi)

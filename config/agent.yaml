@@ -79,4 +79,9 @@ run:
   checkpoint_interval: 10000
   checkpoint_buffer: true   # store the back buffer in checkpoints (exact resume)
   num_threads: 1
+  flush_denormal: true      # the thread that runs updates computes with denormal floats
+                            # (|x| < 1.2e-38) flushed to zero (torch.set_flush_denormal). Why:
+                            # Adam's second moments of near-dead weights decay into denormals,
+                            # which x86 computes ~100x slower: the fused Adam step took 168
+                            # instead of ~20 us (docs/RESULTS.md 5). Per thread, whole thread
   log_interval: 250

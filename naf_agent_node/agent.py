@@ -24,6 +24,7 @@ import math
 import os
 import pathlib
 import tempfile
+import threading
 import warnings
 from collections import deque
 
@@ -33,7 +34,9 @@ import torch
 from .config import AgentConfig, ConfigError
 
 CHECKPOINT_FORMAT = 'muscle_naf/naf_agent'
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+# version 1 (up to 9911a5c): mu, V and L as one block-diagonal MLP; converted on load
+READABLE_VERSIONS = (1, 2)
 
 
 class NonFiniteError(RuntimeError):
@@ -62,11 +65,21 @@ class CheckpointError(RuntimeError):
 # ----------------------------------------------------------------------------------------
 # Network
 # ----------------------------------------------------------------------------------------
-class FusedNAFNet(torch.nn.Module):
-    """mu, V and L networks fused into one block-diagonal MLP.
+class NAFNet(torch.nn.Module):
+    """mu(s), V(s) and L(s) as two MLPs: mu on its own, V and L fused layer by layer into one
+    block-diagonal MLP (``vl``).
 
-    Input: s (obs_dim) or, with ``l_input='as'``, [s, a] where only L's block sees a.
-    Output columns: [mu_pre (n) | V (1) | L diagonal pre (n) | L strictly-lower (n(n-1)/2)].
+    Why two and not one fused MLP of all three: mu is the wide one (128 against 32 for V and
+    L) and, with hindsight_bc, it also sees the pair rows; a single block-diagonal matmul would
+    spend most of its flops and Adam work on zero blocks (a 192x192 middle layer holding
+    128^2 + 2 * 32^2 useful weights). V and L are the same size, so fusing them costs little.
+    Off-diagonal blocks of ``vl`` start at zero and their gradients are masked to zero, so
+    (Adam, no weight decay) they stay exactly zero.
+
+    Input of ``forward``: s (obs_dim) or, with ``l_input='as'``, [s, a] where only L's block
+    sees a. Output columns: [mu_pre (n) | V (1) | L diagonal pre (n) | L strictly-lower
+    (n(n-1)/2)]. Parameters, in ``parameters()`` order: mu's weights, mu's biases, vl's
+    weights, vl's biases (``mu_weights``, ``mu_biases``, ``vl_weights``, ``vl_biases``).
     """
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: AgentConfig):
@@ -74,54 +87,111 @@ class FusedNAFNet(torch.nn.Module):
         n = act_dim
         self.obs_dim, self.act_dim = obs_dim, n
         self.l_input_action = cfg.l_input == 'as'
-        in_dim = obs_dim + (n if self.l_input_action else 0)
-        widths = list(zip(cfg.hidden_mu, cfg.hidden_v, cfg.hidden_l))
-        out_sizes = (n, 1, n + n * (n - 1) // 2)
-        # input rows visible per block: mu and V see s only; L sees s (and a if 'as')
-        in_rows = [(0, obs_dim), (0, obs_dim), (0, in_dim)]
-        self.weights = torch.nn.ParameterList()
-        self.biases = torch.nn.ParameterList()
+        vl_in = obs_dim + (n if self.l_input_action else 0)
+        self.hidden_mu = list(cfg.hidden_mu)
+        self.hidden_vl = list(zip(cfg.hidden_v, cfg.hidden_l))
+        self.mu_weights, self.mu_biases = torch.nn.ParameterList(), torch.nn.ParameterList()
+        self.vl_weights, self.vl_biases = torch.nn.ParameterList(), torch.nn.ParameterList()
+        # mu: s -> hidden_mu -> n
+        prev = obs_dim
+        for size in self.hidden_mu + [n]:
+            w, b = torch.empty(prev, size), torch.empty(size)
+            bound = 1.0 / math.sqrt(prev)      # torch.nn.Linear's default init
+            w.uniform_(-bound, bound)
+            b.uniform_(-bound, bound)
+            self.mu_weights.append(torch.nn.Parameter(w))
+            self.mu_biases.append(torch.nn.Parameter(b))
+            prev = size
+        # V | L, block-diagonal: V sees s only; L sees s (and a with l_input='as')
         masks = []
         prev_sizes = None
-        for layer in range(len(widths) + 1):
-            sizes = widths[layer] if layer < len(widths) else out_sizes
-            rows_in = in_dim if prev_sizes is None else sum(prev_sizes)
-            cols = sum(sizes)
-            w = torch.zeros(rows_in, cols)
-            b = torch.zeros(cols)
-            mask = torch.zeros(rows_in, cols)
-            c0 = 0
-            r0 = 0
-            for k in range(3):
+        out_sizes = (1, n + n * (n - 1) // 2)
+        for layer in range(len(self.hidden_vl) + 1):
+            sizes = self.hidden_vl[layer] if layer < len(self.hidden_vl) else out_sizes
+            rows = vl_in if prev_sizes is None else sum(prev_sizes)
+            w, b = torch.zeros(rows, sum(sizes)), torch.zeros(sum(sizes))
+            mask = torch.zeros(rows, sum(sizes))
+            r0 = c0 = 0
+            for k, in_rows in enumerate(((0, obs_dim), (0, vl_in))):
                 if prev_sizes is None:
-                    ra, rb = in_rows[k]
+                    ra, rb = in_rows
                 else:
                     ra, rb = r0, r0 + prev_sizes[k]
                     r0 = rb
-                fan_in = rb - ra
-                bound = 1.0 / math.sqrt(fan_in)
+                bound = 1.0 / math.sqrt(rb - ra)
                 w[ra:rb, c0:c0 + sizes[k]].uniform_(-bound, bound)
                 b[c0:c0 + sizes[k]].uniform_(-bound, bound)
                 mask[ra:rb, c0:c0 + sizes[k]] = 1.0
                 c0 += sizes[k]
-            self.weights.append(torch.nn.Parameter(w))
-            self.biases.append(torch.nn.Parameter(b))
+            self.vl_weights.append(torch.nn.Parameter(w))
+            self.vl_biases.append(torch.nn.Parameter(b))
             masks.append(mask)
             prev_sizes = sizes
         for i, m in enumerate(masks):
-            self.register_buffer(f'mask{i}', m, persistent=False)
-        self.hidden_sizes = widths
-        self.mu_cols = [w[0] for w in widths] + [n]
+            self.register_buffer(f'vl_mask{i}', m, persistent=False)
 
-    def masks(self):
-        return [getattr(self, f'mask{i}') for i in range(len(self.weights))]
+    def param_masks(self) -> list:
+        """Per parameter (``parameters()`` order): its block mask, or None (unmasked)."""
+        nm, nv = len(self.mu_weights), len(self.vl_weights)
+        return [None] * (2 * nm) + [getattr(self, f'vl_mask{i}') for i in range(nv)] + [None] * nv
+
+    def mu_forward(self, s: torch.Tensor) -> torch.Tensor:
+        return _mlp(s, self.mu_weights, self.mu_biases)
+
+    def vl_forward(self, x: torch.Tensor) -> torch.Tensor:
+        return _mlp(x, self.vl_weights, self.vl_biases)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        ws, bs = self.weights, self.biases
-        last = len(ws) - 1
-        for i in range(last):
-            x = torch.relu(torch.addmm(bs[i], x, ws[i]))
-        return torch.addmm(bs[last], x, ws[last])
+        return torch.cat([self.mu_forward(x[:, :self.obs_dim]), self.vl_forward(x)], 1)
+
+
+def _mlp(x, ws, bs):
+    last = len(ws) - 1
+    for i in range(last):
+        x = torch.relu(torch.addmm(bs[i], x, ws[i]))
+    return torch.addmm(bs[last], x, ws[last])
+
+
+def _mlp_grads(hs: list, ws: list, dout: torch.Tensor) -> tuple[list, list]:
+    """Weight and bias gradients of a ReLU MLP from its layer inputs hs (hs[0] = the input,
+    hs[i] = relu output of layer i-1) and the output's gradient dout."""
+    gw, gb = [None] * len(ws), [None] * len(ws)
+    dz = dout
+    for i in range(len(ws) - 1, -1, -1):
+        gw[i] = torch.mm(hs[i].t(), dz)
+        gb[i] = dz.sum(0)
+        if i:
+            dz = torch.ops.aten.threshold_backward(torch.mm(dz, ws[i].t()), hs[i], 0)
+    return gw, gb
+
+
+def fused_layout_to_split(tensors: list, obs_dim: int, act_dim: int, cfg: AgentConfig) -> list:
+    """Checkpoint version 1 (up to 9911a5c) stored mu, V and L as ONE block-diagonal MLP:
+    per layer a weight [mu | V | L] columns x rows, then the biases. Slice its per-parameter
+    tensors (weights, Adam moments) into this layout's order: mu's weights, mu's biases, vl's
+    weights, vl's biases. Exact: the slices are the blocks the old masks kept."""
+    n = act_dim
+    widths = list(zip(cfg.hidden_mu, cfg.hidden_v, cfg.hidden_l))
+    layers = len(widths) + 1
+    if len(cfg.hidden_mu) != len(cfg.hidden_v) or len(tensors) != 2 * layers:
+        raise ValueError(f'a fused-layout checkpoint has {len(tensors) // 2} layers; this '
+                         f'configuration has {len(cfg.hidden_mu) + 1} (mu) and '
+                         f'{len(cfg.hidden_v) + 1} (V, L)')
+    sizes = widths + [(n, 1, n + n * (n - 1) // 2)]
+    ws, bs = tensors[:layers], tensors[layers:]
+    mw, mb, vw, vb = [], [], [], []
+    for i in range(layers):
+        m, v, l = sizes[i]
+        if i == 0:
+            mu_rows, vl_rows = slice(0, obs_dim), slice(0, ws[0].shape[0])
+        else:
+            pm = sizes[i - 1][0]
+            mu_rows, vl_rows = slice(0, pm), slice(pm, ws[i].shape[0])
+        mw.append(ws[i][mu_rows, :m])
+        mb.append(bs[i][:m])
+        vw.append(ws[i][vl_rows, m:m + v + l])
+        vb.append(bs[i][m:m + v + l])
+    return [t.contiguous() for t in mw + mb + vw + vb]
 
 
 def _tril_helpers(n: int):
@@ -244,8 +314,8 @@ class NAFAgent:
         self._set_obs_bounds(obs_low, obs_high)
 
         torch.manual_seed(self.seed)
-        self.net = FusedNAFNet(d, n, cfg)
-        self.target = FusedNAFNet(d, n, cfg)
+        self.net = NAFNet(d, n, cfg)
+        self.target = NAFNet(d, n, cfg)
         self.target.load_state_dict(self.net.state_dict())
         for p in self.target.parameters():
             p.requires_grad_(False)
@@ -254,7 +324,7 @@ class NAFAgent:
         # it); measured gain there 1.65 -> 1.48 mm, none on the other envs (docs/RESULTS.md 2b)
         self.avg = None
         if cfg.policy_average > 0:
-            self.avg = FusedNAFNet(d, n, cfg)
+            self.avg = NAFNet(d, n, cfg)
             self.avg.load_state_dict(self.net.state_dict())
             for p in self.avg.parameters():
                 p.requires_grad_(False)
@@ -265,6 +335,7 @@ class NAFAgent:
         self._srng = np.random.default_rng(np.random.SeedSequence([self.seed, 1]))  # sampling
         self._found_inf = torch.zeros(1)
         self._one = torch.ones(1)
+        self._ftz_thread = None
 
         self._rows, self._cols, self._scatter = _tril_helpers(n)
         self._rows_onehot = torch.zeros(len(self._rows), n)
@@ -347,41 +418,33 @@ class NAFAgent:
         self._steps = [x['step'] for x in st]
         g = self.optim.param_groups[0]
         self._betas = tuple(g['betas'])
-        masks = self.net.masks()
-        self._masked_idx = [i for i, m in enumerate(masks) if not bool(m.all())]
+        masks = self.net.param_masks()
+        self._masked_idx = [i for i, m in enumerate(masks) if m is not None and not bool(m.all())]
         self._masks = [masks[i] for i in self._masked_idx]
-        nw = len(self.net.weights)
-        assert params[:nw] == list(self.net.weights)      # weights first, then biases
-        self._wd = [w.detach() for w in self.net.weights]
-        self._bd = [b.detach() for b in self.net.biases]
+        net = self.net
+        assert params == [*net.mu_weights, *net.mu_biases, *net.vl_weights, *net.vl_biases]
+        self._mu_wd = [w.detach() for w in net.mu_weights]
+        self._mu_bd = [b.detach() for b in net.mu_biases]
+        self._vl_wd = [w.detach() for w in net.vl_weights]
+        self._vl_bd = [b.detach() for b in net.vl_biases]
 
-    def _mu_block_views(self, net: FusedNAFNet) -> list:
-        cols = net.mu_cols
-        views = []
-        for i, (w, b) in enumerate(zip(net.weights, net.biases)):
-            wn, bn = w.detach().numpy(), b.detach().numpy()
-            r = self.obs_dim if i == 0 else cols[i - 1]
-            views.append((wn[:r, :cols[i]], bn[:cols[i]]))
-        return views
+    @staticmethod
+    def _mu_views_of(net: NAFNet) -> list:
+        return [(w.detach().numpy(), b.detach().numpy())
+                for w, b in zip(net.mu_weights, net.mu_biases)]
 
     def _refresh_views(self):
-        """numpy views (shared memory) of mu's block, for allocation-free acting."""
-        self._mu_views = self._mu_block_views(self.net)
-        self._greedy_views = (self._mu_block_views(self.avg) if self.avg is not None
-                              else self._mu_views)
-        # V block of the TARGET net (rows: s only, also with l_input='as')
-        hm = [w[0] for w in self.net.hidden_sizes]
-        hv = [w[1] for w in self.net.hidden_sizes]
-        n = self.act_dim
+        """numpy views (shared memory) of mu's weights, for allocation-free acting, and of
+        the target's V block, for the TD targets."""
+        self._mu_views = self._mu_views_of(self.net)
+        self._greedy_views = self._mu_views_of(self.avg) if self.avg is not None else self._mu_views
+        # V block of the TARGET net's vl (rows: s only, also with l_input='as')
+        hv = [w[0] for w in self.target.hidden_vl] + [1]
         tv = []
-        for i, (w, b) in enumerate(zip(self.target.weights, self.target.biases)):
+        for i, (w, b) in enumerate(zip(self.target.vl_weights, self.target.vl_biases)):
             wn, bn = w.detach().numpy(), b.detach().numpy()
-            if i == 0:
-                r = slice(0, self.obs_dim)
-            else:
-                r = slice(hm[i - 1], hm[i - 1] + hv[i - 1])
-            c = slice(hm[i], hm[i] + hv[i]) if i < len(hm) else slice(n, n + 1)
-            tv.append((wn[r, c], bn[c]))
+            rows = self.obs_dim if i == 0 else hv[i - 1]
+            tv.append((wn[:rows, :hv[i]], bn[:hv[i]]))
         self._tv_views = tv
 
     def _stream(self, stream: int) -> _Stream:
@@ -616,6 +679,11 @@ class NAFAgent:
         if not self.ready():
             return None
         c = self.config
+        if c.flush_denormal and self._ftz_thread != threading.get_ident():
+            # the CPU mode is per thread: set it in whichever thread updates (the node's
+            # executor thread, a trainer's); see config/agent.yaml flush_denormal
+            torch.set_flush_denormal(True)
+            self._ftz_thread = threading.get_ident()
         d, n = self.obs_dim, self.act_dim
         idx = self._srng.integers(0, self.buffer_size, c.batch_size)
         b = self._buf_np[idx]
@@ -636,46 +704,38 @@ class NAFAgent:
         total = loss if bc is None else loss + c.hindsight_bc * self._bc_error(bc)
         return self._apply(total, q, loss)
 
-    def _pair_input(self, bc: torch.Tensor) -> torch.Tensor:
-        """The net's input for (s | a) pairs: s, with zeros standing in for a in the 'as'
-        input (only L's block sees a; the pairs train mu)."""
-        s = bc[:, :self.obs_dim]
-        if self.net.l_input_action:
-            s = torch.cat([s, torch.zeros(s.shape[0], self.act_dim)], 1)
-        return s
-
     def _bc_error(self, bc: torch.Tensor) -> torch.Tensor:
         """mean ||mu(s) - a||^2 over (s | a) pairs, both normalised (autograd reference)."""
-        mu = torch.sigmoid(self.net(self._pair_input(bc))[:, :self.act_dim] * self.config.mu_slope)
+        mu = torch.sigmoid(self.net.mu_forward(bc[:, :self.obs_dim]) * self.config.mu_slope)
         return (mu - bc[:, self.obs_dim:]).square().sum(1).mean()
 
     def _manual_grads(self, s: torch.Tensor, a: torch.Tensor, y: torch.Tensor,
                       bc: torch.Tensor | None = None):
-        """Loss gradients of the fused net by hand (no autograd graph): ~half the ops' cost.
+        """Loss gradients of the net by hand (no autograd graph): ~half the ops' cost.
 
         Same maths as ``q_terms`` + the TD loss (+ hindsight_bc * ``_bc_error`` on the pairs
-        bc, run through the net as extra rows: in the gradients, not in the returned loss,
-        which stays the TD loss); ``test_naf_model`` checks it against autograd.
+        bc, run through mu as extra rows: in the gradients, not in the returned loss, which
+        stays the TD loss); ``test_naf_model`` checks it against autograd.
         """
         c = self.config
         n = self.act_dim
-        ws, bs = self._wd, self._bd
-        x = torch.cat([s, a], 1) if self.net.l_input_action else s
-        bsz = x.shape[0]
-        if bc is not None:
-            x = torch.cat([x, self._pair_input(bc)], 0)
-        hs = [x]
-        last = len(ws) - 1
-        for i in range(last):
-            x = torch.relu(torch.addmm(bs[i], x, ws[i]))
-            hs.append(x)
-        out = torch.addmm(bs[last], x, ws[last])
+        bsz = s.shape[0]
+        # ---- forward: mu on the batch (+ the pair rows), V | L on the batch
+        hm = [s if bc is None else torch.cat([s, bc[:, :self.obs_dim]], 0)]
+        hv = [torch.cat([s, a], 1) if self.net.l_input_action else s]
+        outs = []
+        for hs, ws, bs in ((hm, self._mu_wd, self._mu_bd), (hv, self._vl_wd, self._vl_bd)):
+            x = hs[0]
+            for i in range(len(ws) - 1):
+                x = torch.relu(torch.addmm(bs[i], x, ws[i]))
+                hs.append(x)
+            outs.append(torch.addmm(bs[-1], x, ws[-1]))
         # ---- head: Q = V - 1/2 ||L^T (a - mu)||^2
-        mu_all = mu = torch.sigmoid(out[:, :n] * c.mu_slope)
+        mu_all = mu = torch.sigmoid(outs[0] * c.mu_slope)
         if bc is not None:   # the pair rows' mu is used below; the head sees the batch only
-            out, mu = out[:bsz], mu_all[:bsz]
-        v = out[:, n]
-        raw = out[:, n + 1:]
+            mu = mu_all[:bsz]
+        v = outs[1][:, 0]
+        raw = outs[1][:, 1:]
         if c.l_preact_clip > 0:
             raw_c = raw.clamp(-c.l_preact_clip, c.l_preact_clip)
         else:
@@ -725,29 +785,19 @@ class NAFAgent:
             dv = dv * (v > 0).unsqueeze(1)
         if n > 1:
             d_off = d_off.mul_(-c.l_scale) if c.l_scale != 1.0 else d_off.neg_()
-        parts = [d_mu_pre, dv, d_dpre] + ([d_off] if n > 1 else [])
-        dout = torch.cat(parts, 1)
+        dout_vl = torch.cat([dv, d_dpre] + ([d_off] if n > 1 else []), 1)
         if c.l_preact_clip > 0:
-            dout[:, n + 1:] *= (raw.abs() <= c.l_preact_clip)
-        if bc is not None:   # hindsight_bc * mean ||mu - a||^2: gradient on mu's columns only
+            dout_vl[:, 1:] *= (raw.abs() <= c.l_preact_clip)
+        dout_mu = d_mu_pre
+        if bc is not None:   # hindsight_bc * mean ||mu - a||^2 on the pair rows (mu only)
             mu_bc = mu_all[bsz:]
             nb = mu_bc.shape[0]
             d_bc = torch.addcmul(mu_bc, mu_bc, mu_bc, value=-1.0).mul_(mu_bc - bc[:, self.obs_dim:])
-            d_bc = torch.nn.functional.pad(d_bc.mul_(2.0 * c.hindsight_bc * c.mu_slope / nb),
-                                           (0, dout.shape[1] - n))
-            dout = torch.cat([dout, d_bc], 0)
-        # ---- MLP backward
-        gw = [None] * len(ws)
-        gb = [None] * len(ws)
-        dz = dout
-        for i in range(last, -1, -1):
-            gw[i] = torch.mm(hs[i].t(), dz)
-            gb[i] = dz.sum(0)
-            if i:
-                dz = torch.ops.aten.threshold_backward(torch.mm(dz, ws[i].t()), hs[i], 0)
-        # parameter order of net.parameters(): weights then biases (ParameterList order)
-        grads = gw + gb
-        return grads, loss, q
+            dout_mu = torch.cat([d_mu_pre, d_bc.mul_(2.0 * c.hindsight_bc * c.mu_slope / nb)], 0)
+        # ---- MLP backward, in net.parameters() order: mu's weights, biases, vl's weights, biases
+        gw_mu, gb_mu = _mlp_grads(hm, self._mu_wd, dout_mu)
+        gw_vl, gb_vl = _mlp_grads(hv, self._vl_wd, dout_vl)
+        return gw_mu + gb_mu + gw_vl + gb_vl, loss, q
 
     def _apply(self, total: torch.Tensor, q: torch.Tensor, loss: torch.Tensor | None = None
                ) -> dict:
@@ -879,9 +929,9 @@ class NAFAgent:
                                   f'loader: {_load_failure(e)})') from None
         if not isinstance(st, dict) or st.get('format') != CHECKPOINT_FORMAT:
             raise CheckpointError(f'{path}: not a muscle_naf NAF agent checkpoint')
-        if st.get('version') != CHECKPOINT_VERSION:
+        if st.get('version') not in READABLE_VERSIONS:
             raise CheckpointError(f'{path}: checkpoint version {st.get("version")!r}, '
-                                  f'this code reads {CHECKPOINT_VERSION}')
+                                  f'this code reads {", ".join(map(str, READABLE_VERSIONS))}')
         missing = [k for k in ('obs_dim', 'act_dim', 'config_json', 'net', 'target', 'optim',
                                'counters') if k not in st]
         if missing:
@@ -912,12 +962,40 @@ class NAFAgent:
         """Restore this agent in place (shapes must match)."""
         self._load_state_dict(self.read_checkpoint(path), path)
 
+    def _split_fused_layout(self, st: dict) -> dict:
+        """A version-1 checkpoint's nets and Adam state in this layout (a shallow copy)."""
+        st = dict(st)
+        names = [k for k, _ in self.net.named_parameters()]
+        d, n, cfg = self.obs_dim, self.act_dim, self.config
+
+        def split_net(sd):
+            layers = sum(1 for k in sd if k.startswith('weights.'))
+            old = [sd[f'weights.{i}'] for i in range(layers)] + \
+                [sd[f'biases.{i}'] for i in range(layers)]
+            return dict(zip(names, fused_layout_to_split(old, d, n, cfg)))
+
+        for key in ('net', 'target', 'policy_average'):
+            if key in st:
+                st[key] = split_net(st[key])
+        opt = st['optim']
+        old_state = [opt['state'][i] for i in sorted(opt['state'])]
+        moments = {m: fused_layout_to_split([s[m] for s in old_state], d, n, cfg)
+                   for m in ('exp_avg', 'exp_avg_sq')}
+        steps = old_state[0]['step']   # one Adam step count for all (updated together)
+        state = {i: {'step': steps.clone(), 'exp_avg': moments['exp_avg'][i],
+                     'exp_avg_sq': moments['exp_avg_sq'][i]} for i in range(len(names))}
+        groups = [dict(g, params=list(range(len(names)))) for g in opt['param_groups']]
+        st['optim'] = {'state': state, 'param_groups': groups}
+        return st
+
     def _load_state_dict(self, st: dict, path):
         if (int(st['obs_dim']), int(st['act_dim'])) != (self.obs_dim, self.act_dim):
             raise CheckpointError(f'{path}: checkpoint is for obs_dim={st["obs_dim"]}, '
                                   f'act_dim={st["act_dim"]}; this agent has obs_dim={self.obs_dim}, '
                                   f'act_dim={self.act_dim}')
         try:
+            if st.get('version') == 1:
+                st = self._split_fused_layout(st)
             self.net.load_state_dict(st['net'])
             self.target.load_state_dict(st['target'])
             self.optim.load_state_dict(st['optim'])
@@ -925,8 +1003,8 @@ class NAFAgent:
                 # a checkpoint trained without averaging: start the average from its weights
                 self.avg.load_state_dict(st.get('policy_average', st['net']))
             for net in (self.net,) if self.avg is None else (self.net, self.avg):
-                for m, w in zip(net.masks(), net.weights):
-                    if bool((w.detach()[m == 0] != 0).any()):
+                for m, w in zip(net.param_masks(), net.parameters()):
+                    if m is not None and bool((w.detach()[m == 0] != 0).any()):
                         raise CheckpointError(f'{path}: network weights do not have this '
                                               f'configuration\'s block structure (different '
                                               f'config?)')
@@ -987,7 +1065,7 @@ class NAFAgent:
         self._refresh_views()
 
 
-__all__ = ['NAFAgent', 'NonFiniteError', 'CheckpointError', 'FusedNAFNet', 'AgentConfig',
+__all__ = ['NAFAgent', 'NonFiniteError', 'CheckpointError', 'NAFNet', 'AgentConfig',
            'ThresholdCurriculum']
 
 

@@ -91,6 +91,7 @@ class AgentConfig:
     checkpoint_interval: int = 10000            # env steps between periodic checkpoints
     checkpoint_buffer: bool = True              # store the back buffer in checkpoints
     num_threads: int = 1                        # torch.set_num_threads
+    flush_denormal: bool = True                 # flush-to-zero CPU mode in the updating thread
     log_interval: int = 250                     # env steps between progress-bar refreshes
 
     # ------------------------------------------------------------------
@@ -108,9 +109,9 @@ class AgentConfig:
             v = getattr(self, key)
             need(isinstance(v, list) and len(v) >= 1 and all(isinstance(x, int) and x > 0 for x in v),
                  key, 'must be a non-empty list of positive integers')
-        need(len(self.hidden_mu) == len(self.hidden_v) == len(self.hidden_l), 'hidden_l',
-             'hidden_mu, hidden_v and hidden_l must have the same number of layers '
-             '(the three networks are fused layer by layer)')
+        need(len(self.hidden_v) == len(self.hidden_l), 'hidden_l',
+             'hidden_v and hidden_l must have the same number of layers '
+             '(V and L are fused layer by layer)')
         need(0 < self.mu_slope, 'mu_slope', 'must be > 0 (paper: 0 < m < 1)')
         need(self.l_input in ('s', 'as'), 'l_input', "must be 's' or 'as'")
         need(self.l_diag in ('softplus', 'exp'), 'l_diag', "must be 'softplus' or 'exp'")

@@ -1,6 +1,9 @@
 """NAF agent mechanics: target updates, dual buffer, OU schedule, streams, checkpoints, guards."""
+import json
 import os
+import pathlib
 import pickle
+import threading
 
 import numpy as np
 import pytest
@@ -199,6 +202,34 @@ def test_malicious_and_foreign_checkpoints_refused(tmp_path):
         NAFAgent.load(tmp_path / 'missing.pt')
 
 
+DATA = pathlib.Path(__file__).parent / 'data'
+
+
+@pytest.mark.parametrize('name', ['fused_layout_s', 'fused_layout_as_avg'])
+def test_checkpoint_of_the_fused_layout_loads_exactly(name, tmp_path):
+    """Checkpoints up to 9911a5c (version 1) kept mu, V and L in one block-diagonal MLP.
+    test/data/make_fused_layout_checkpoints.py wrote these with that commit's code, with mu
+    on three probes before and after one more update; the split layout must reproduce both
+    (weights and Adam moments sliced, not re-learned) and re-save as version 2."""
+    exp = json.loads((DATA / 'fused_layout_expected.json').read_text())[name]
+    ag = NAFAgent.load(DATA / f'{name}.pt')
+    assert torch.load(DATA / f'{name}.pt', weights_only=True)['version'] == 1
+    probe = np.array(exp['probe'], np.float32)
+    np.testing.assert_allclose([ag.mu(p) for p in probe], exp['mu'], rtol=0, atol=1e-6)
+    assert ag.update() is not None
+    np.testing.assert_allclose([ag.mu(p) for p in probe], exp['mu_after_update'], rtol=0, atol=1e-7)
+    np.testing.assert_allclose([ag.mu(p, averaged=True) for p in probe],
+                               exp['greedy_after_update'], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(ag.target_v(ag.normalize_obs(probe)), exp['target_v_after_update'],
+                               rtol=0, atol=1e-5)
+    again = NAFAgent.load(ag.save(tmp_path / 'v2.pt'))
+    assert torch.load(tmp_path / 'v2.pt', weights_only=True)['version'] == 2
+    assert _same(list(again.net.parameters()), list(ag.net.parameters()))
+    # a fused checkpoint into an agent of another shape: a clear error, not a crash
+    with pytest.raises(CheckpointError, match='does not fit'):
+        NAFAgent.load(DATA / f'{name}.pt', AgentConfig(**dict(exp['config'], hidden_mu=[8])))
+
+
 def test_nan_guard_leaves_weights_intact(tmp_path):
     ag = NAFAgent(3, 4, AgentConfig(warmup_steps=10, batch_size=4), seed=0)
     _fill(ag, 30, episode_len=10)
@@ -223,9 +254,30 @@ def test_nan_guard_leaves_weights_intact(tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(good, ag.net.parameters()))
     # a non-finite action is refused too
     with torch.no_grad():
-        ag.net.weights[-1][:, 0] = float('nan')
+        ag.net.mu_weights[-1][:, 0] = float('nan')
     with pytest.raises(NonFiniteError, match='action'):
         ag.act(np.ones(3), explore=False)
+
+
+@pytest.mark.parametrize('flush', [True, False])
+def test_flush_denormal_is_set_in_the_thread_that_updates(flush):
+    """Denormal Adam moments made the fused Adam step ~8x slower (config/agent.yaml). The CPU
+    mode is per thread (a new thread inherits its creator's), so it is set by update()."""
+    seen = {}
+
+    def worker():
+        torch.set_flush_denormal(False)
+        ag = NAFAgent(3, 2, AgentConfig(warmup_steps=4, batch_size=4, flush_denormal=flush))
+        _fill(ag, 12, episode_len=4)
+        seen['updates'] = ag.updates
+        seen['tiny'] = (torch.tensor([1e-39]) * 1.0).item()
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen['updates'] > 0
+    assert (seen['tiny'] == 0.0) == flush
+    assert flush or seen['tiny'] == pytest.approx(1e-39, rel=1e-3)
 
 
 def test_curriculum_shrinks_threshold():
@@ -354,8 +406,8 @@ def test_policy_average_is_the_polyak_average_of_the_weights_and_survives_checkp
     assert ag.update() is not None
     for a0, a1, w in zip(avg0, ag.avg.parameters(), ag.net.parameters()):
         torch.testing.assert_close(a1, b_t * a0 + (1 - b_t) * w.detach(), rtol=1e-6, atol=1e-7)
-    for m, w in zip(ag.avg.masks(), ag.avg.weights):     # still three separate networks
-        assert not bool((w[m == 0] != 0).any())
+    for m, w in zip(ag.avg.param_masks(), ag.avg.parameters()):   # V, L still separate
+        assert m is None or not bool((w[m == 0] != 0).any())
     # greedy actions come from the average, exploration from the online network
     assert np.allclose(ag.act(o, explore=False), ag.mu(o, averaged=True), atol=1e-6)
     assert not np.allclose(ag.mu(o, averaged=True), ag.mu(o), atol=1e-6)

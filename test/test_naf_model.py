@@ -84,15 +84,18 @@ def test_fused_blocks_stay_separate_after_training():
             ag.end_episode()
         ag.update()
     assert ag.updates > 200
-    for w, m in zip(ag.net.weights, ag.net.masks()):
+    masked = [(w, m) for w, m in zip(ag.net.parameters(), ag.net.param_masks()) if m is not None]
+    assert len(masked) == 3          # the V | L layers
+    for w, m in masked:
         assert bool((w.detach()[m == 0] == 0).all())
-    # separate networks: mu does not depend on V/L weights -> perturb the V block of layer 1
+    # separate networks: mu does not depend on V/L weights, V not on L's -> perturb L's block
+    # of layer 1 (rows: L's layer-0 units 8..31, cols: L's layer-1 units 16..27)
     s = torch.rand(3, 3)
     with torch.no_grad():
-        mu0 = ag.q_terms(s, torch.zeros(3, 6))[2].clone()
-        ag.net.weights[1][16:24, 8:24] += 1.0   # V/L hidden blocks (rows: V, cols: V and L)
-        mu1 = ag.q_terms(s, torch.zeros(3, 6))[2]
-    assert torch.equal(mu0, mu1)
+        q0, v0, mu0, _ = (t.clone() for t in ag.q_terms(s, torch.zeros(3, 6)))
+        ag.net.vl_weights[1][8:32, 16:28] += 1.0
+        q1, v1, mu1, _ = ag.q_terms(s, torch.zeros(3, 6))
+    assert torch.equal(mu0, mu1) and torch.equal(v0, v1) and not torch.equal(q0, q1)
 
 
 # ---------------------------------------------------------------- config
