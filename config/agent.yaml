@@ -54,6 +54,8 @@ replay:                     # dual buffer: episode buffer -> back buffer at epis
   hindsight_bc: 1.0         # > 0: also regress mu onto (achieved position, action) pairs with
                             # this weight (behaviour cloning of hindsight 'final' labels, one
                             # pair per env step, a ring of buffer_capacity pairs). 0 = off
+  hindsight_bc_loss: mse    # mse: ||mu - a||^2 | bce: cross-entropy of mu's logistic output
+                            # with a as a soft label (does not stall where mu saturates)
   buffer_capacity: 50000
   episode_buffer_capacity: 5000
 target:

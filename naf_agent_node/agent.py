@@ -705,9 +705,15 @@ class NAFAgent:
         return self._apply(total, q, loss)
 
     def _bc_error(self, bc: torch.Tensor) -> torch.Tensor:
-        """mean ||mu(s) - a||^2 over (s | a) pairs, both normalised (autograd reference)."""
-        mu = torch.sigmoid(self.net.mu_forward(bc[:, :self.obs_dim]) * self.config.mu_slope)
-        return (mu - bc[:, self.obs_dim:]).square().sum(1).mean()
+        """The hindsight_bc term over (s | a) pairs, both normalised (autograd reference):
+        mean ||mu(s) - a||^2, or (hindsight_bc_loss='bce') the summed cross-entropy of the
+        logistic output against a as a soft label."""
+        z = self.net.mu_forward(bc[:, :self.obs_dim]) * self.config.mu_slope
+        a = bc[:, self.obs_dim:]
+        if self.config.hindsight_bc_loss == 'bce':
+            return torch.nn.functional.binary_cross_entropy_with_logits(
+                z, a, reduction='none').sum(1).mean()
+        return (torch.sigmoid(z) - a).square().sum(1).mean()
 
     def _manual_grads(self, s: torch.Tensor, a: torch.Tensor, y: torch.Tensor,
                       bc: torch.Tensor | None = None):
@@ -792,8 +798,13 @@ class NAFAgent:
         if bc is not None:   # hindsight_bc * mean ||mu - a||^2 on the pair rows (mu only)
             mu_bc = mu_all[bsz:]
             nb = mu_bc.shape[0]
-            d_bc = torch.addcmul(mu_bc, mu_bc, mu_bc, value=-1.0).mul_(mu_bc - bc[:, self.obs_dim:])
-            dout_mu = torch.cat([d_mu_pre, d_bc.mul_(2.0 * c.hindsight_bc * c.mu_slope / nb)], 0)
+            d_bc = mu_bc - bc[:, self.obs_dim:]
+            if c.hindsight_bc_loss == 'bce':      # d/dz of the cross-entropy: m (mu - a)
+                d_bc.mul_(c.hindsight_bc * c.mu_slope / nb)
+            else:                                 # 2 m mu (1 - mu) (mu - a)
+                d_bc.mul_(torch.addcmul(mu_bc, mu_bc, mu_bc, value=-1.0)).mul_(
+                    2.0 * c.hindsight_bc * c.mu_slope / nb)
+            dout_mu = torch.cat([d_mu_pre, d_bc], 0)
         # ---- MLP backward, in net.parameters() order: mu's weights, biases, vl's weights, biases
         gw_mu, gb_mu = _mlp_grads(hm, self._mu_wd, dout_mu)
         gw_vl, gb_vl = _mlp_grads(hv, self._vl_wd, dout_vl)

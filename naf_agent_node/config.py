@@ -61,6 +61,9 @@ class AgentConfig:
                                      # exploration uses the online mu
     hindsight_bc: float = 0.0        # > 0: weight of a behaviour-cloning term on mu, fitted to
                                      # (achieved position, action) pairs (needs hindsight)
+    hindsight_bc_loss: str = 'mse'   # 'mse': ||mu - a||^2 | 'bce': cross-entropy of the logistic
+                                     # output with a as a soft label (no vanishing gradient
+                                     # where mu saturates at 0 or 1); same minimiser E[a | s]
     backward: str = 'manual'         # 'manual' (hand-written gradients, fast) or 'autograd'
     hindsight: bool = False          # also store each step relabelled with the achieved position
                                      # as the target (needs an env relabel(info) hook)
@@ -132,6 +135,7 @@ class AgentConfig:
         need(self.updates_per_step >= 0, 'updates_per_step', 'must be >= 0')
         need(self.hindsight_future >= 0, 'hindsight_future', 'must be >= 0')
         need(self.hindsight_bc >= 0, 'hindsight_bc', 'must be >= 0 (0 = off)')
+        need(self.hindsight_bc_loss in ('mse', 'bce'), 'hindsight_bc_loss', "must be 'mse' or 'bce'")
         need(self.hindsight_bc == 0 or self.hindsight, 'hindsight_bc',
              'needs hindsight=true (the pairs come from the hindsight relabelling)')
         need(0.0 <= self.policy_average < 1.0, 'policy_average', 'must be in [0, 1) (0 = off)')

@@ -124,7 +124,7 @@ def test_overrides_parsed_to_field_types():
     ('gamma=1.5', 'gamma'), ('lr=-1', 'lr'), ('target_update=sometimes', 'target_update'),
     ('hidden_mu=[32, -1]', 'hidden_mu'), ('curriculum=maybe', 'true/false'), ('lr', 'key=value'),
     ('hidden_l=[32, 32, 32]', 'same number of layers'), ('lr=.nan', 'finite'),
-    ('hindsight_bc=-1', 'hindsight_bc'), ('hindsight_bc=1', 'needs hindsight=true'),
+    ('hindsight_bc=-1', 'hindsight_bc'), ('hindsight_bc=1', 'needs hindsight=true'), ('hindsight_bc_loss=l1', 'hindsight_bc_loss'),
 ])
 def test_config_errors_are_clear(override, words):
     with pytest.raises(ConfigError) as e:
@@ -156,10 +156,11 @@ def test_config_file_errors(tmp_path):
                                 dict(loss='huber', huber_delta=0.3), dict(l_preact_clip=0.05), dict(l_scale=7.0, l_diag='exp'),
                                 dict(hidden_mu=[8, 16], hidden_v=[16, 8], hidden_l=[12, 20])])
 @pytest.mark.parametrize('n', [1, 6])
-@pytest.mark.parametrize('with_bc', [False, True])
+@pytest.mark.parametrize('with_bc', [False, 'mse', 'bce'])
 def test_manual_gradients_match_autograd(kw, n, with_bc):
-    # with_bc: + hindsight_bc * mean ||mu(s) - a||^2 on 24 extra (s | a) pairs
-    ag = NAFAgent(3, n, AgentConfig(**kw, hindsight=True, hindsight_bc=0.7), seed=2)
+    # with_bc: + hindsight_bc * (mean ||mu(s) - a||^2 | cross-entropy) on 24 extra (s | a) pairs
+    ag = NAFAgent(3, n, AgentConfig(**kw, hindsight=True, hindsight_bc=0.7,
+                                    hindsight_bc_loss=with_bc or 'mse'), seed=2)
     g = torch.Generator().manual_seed(0)
     s = torch.rand(32, 3, generator=g) * 0.2 - 0.1
     a = torch.rand(32, n, generator=g)
