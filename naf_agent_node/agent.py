@@ -79,7 +79,9 @@ class NAFNet(torch.nn.Module):
     Input of ``forward``: s (obs_dim) or, with ``l_input='as'``, [s, a] where only L's block
     sees a. Output columns: [mu_pre (n) | V (1) | L diagonal pre (n) | L strictly-lower
     (n(n-1)/2)]. Parameters, in ``parameters()`` order: mu's weights, mu's biases, vl's
-    weights, vl's biases (``mu_weights``, ``mu_biases``, ``vl_weights``, ``vl_biases``).
+    weights, vl's biases (``mu_weights``, ``mu_biases``, ``vl_weights``, ``vl_biases``), then,
+    with hindsight_model > 0, the forward model f(a) -> s's (``model_weights``,
+    ``model_biases``; not part of Q, it trains mu through the distal-teacher term).
     """
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: AgentConfig):
@@ -129,11 +131,24 @@ class NAFNet(torch.nn.Module):
             prev_sizes = sizes
         for i, m in enumerate(masks):
             self.register_buffer(f'vl_mask{i}', m, persistent=False)
+        # forward model f: action (normalised) -> the observation it achieves (normalised)
+        self.model_weights, self.model_biases = torch.nn.ParameterList(), torch.nn.ParameterList()
+        if cfg.hindsight_model > 0:
+            prev = n
+            for size in list(cfg.hidden_model) + [obs_dim]:
+                w, b = torch.empty(prev, size), torch.empty(size)
+                bound = 1.0 / math.sqrt(prev)
+                w.uniform_(-bound, bound)
+                b.uniform_(-bound, bound)
+                self.model_weights.append(torch.nn.Parameter(w))
+                self.model_biases.append(torch.nn.Parameter(b))
+                prev = size
 
     def param_masks(self) -> list:
         """Per parameter (``parameters()`` order): its block mask, or None (unmasked)."""
-        nm, nv = len(self.mu_weights), len(self.vl_weights)
-        return [None] * (2 * nm) + [getattr(self, f'vl_mask{i}') for i in range(nv)] + [None] * nv
+        nm, nv, nf = len(self.mu_weights), len(self.vl_weights), len(self.model_weights)
+        return [None] * (2 * nm) + [getattr(self, f'vl_mask{i}') for i in range(nv)] + \
+            [None] * (nv + 2 * nf)
 
     def mu_forward(self, s: torch.Tensor) -> torch.Tensor:
         return _mlp(s, self.mu_weights, self.mu_biases)
@@ -350,7 +365,9 @@ class NAFAgent:
         self._buf_pos = 0
         # hindsight_bc: back buffer of (normalised achieved position | action) pairs, one per
         # env step, sampled like the replay (never the running episode's)
-        self.bc_buffer = torch.zeros(cfg.buffer_capacity if cfg.hindsight_bc > 0 else 0, d + n)
+        # (also the forward model's data, hindsight_model)
+        self._pairs_on = cfg.hindsight_bc > 0 or cfg.hindsight_model > 0
+        self.bc_buffer = torch.zeros(cfg.buffer_capacity if self._pairs_on else 0, d + n)
         self._bc_np = self.bc_buffer.numpy()
         self.bc_size = 0
         self._bc_pos = 0
@@ -415,18 +432,28 @@ class NAFAgent:
         self._params = params
         self._exp_avgs = [x['exp_avg'] for x in st]
         self._exp_avg_sqs = [x['exp_avg_sq'] for x in st]
-        self._steps = [x['step'] for x in st]
+        # One Adam step count for all parameters (they are always stepped together): each
+        # parameter's state holds the same tensor, so one add_ advances all (a foreach add
+        # over 12 scalar tensors cost 12 separate ops here). Re-shared after every load.
+        step = st[0]['step']
+        for x in st:
+            x['step'] = step
+        self._step = step
+        self._steps = [step] * len(st)
         g = self.optim.param_groups[0]
         self._betas = tuple(g['betas'])
         masks = self.net.param_masks()
         self._masked_idx = [i for i, m in enumerate(masks) if m is not None and not bool(m.all())]
         self._masks = [masks[i] for i in self._masked_idx]
         net = self.net
-        assert params == [*net.mu_weights, *net.mu_biases, *net.vl_weights, *net.vl_biases]
+        assert params == [*net.mu_weights, *net.mu_biases, *net.vl_weights, *net.vl_biases,
+                          *net.model_weights, *net.model_biases]
         self._mu_wd = [w.detach() for w in net.mu_weights]
         self._mu_bd = [b.detach() for b in net.mu_biases]
         self._vl_wd = [w.detach() for w in net.vl_weights]
         self._vl_bd = [b.detach() for b in net.vl_biases]
+        self._model_wd = [w.detach() for w in net.model_weights]
+        self._model_bd = [b.detach() for b in net.model_biases]
 
     @staticmethod
     def _mu_views_of(net: NAFNet) -> list:
@@ -452,7 +479,7 @@ class NAFAgent:
         if s is None:
             s = self.streams[stream] = _Stream(
                 self.config.episode_buffer_capacity, self._w, self.act_dim,
-                self._bc_np.shape[1] if self.config.hindsight_bc > 0 else 0)
+                self._bc_np.shape[1] if self._pairs_on else 0)
         return s
 
     @property
@@ -537,8 +564,9 @@ class NAFAgent:
         behaviour-cloning term, as in goal-conditioned supervised learning). Why: the paper's
         reward is flat inside d_thres, so Q says little about which action lands exactly; an
         achieved position and the action that reached it is an exact label (the point mass
-        settles within a control period). No-op when hindsight_bc is 0."""
-        if self.config.hindsight_bc <= 0:
+        settles within a control period). The same pairs train the forward model of
+        hindsight_model. No-op when both are 0."""
+        if not self._pairs_on:
             return
         st = self._stream(stream)
         if st.bc_length == st.bc.shape[0]:      # as in _store
@@ -561,11 +589,13 @@ class NAFAgent:
             st.spilled += half
         row = st.buf[st.length]
         d, n = self.obs_dim, self.act_dim
-        row[:d] = self.normalize_obs(obs)      # replay holds normalised observations
+        z = self.normalize_obs(obs)            # replay holds normalised observations
+        row[:d] = z
         row[d:d + n] = action
         row[d + n] = reward
         row[d + n + 1] = 0.0 if terminal else 1.0
-        row[d + n + 2:] = self.normalize_obs(next_obs)
+        # hindsight copies pass the same array as obs and next_obs: normalise it once
+        row[d + n + 2:] = z if next_obs is obs else self.normalize_obs(next_obs)
         st.length += 1
 
     def _push(self, rows: np.ndarray):
@@ -691,37 +721,52 @@ class NAFAgent:
         bt = torch.from_numpy(b)
         yt = torch.from_numpy(y)
         bc = None
-        if c.hindsight_bc > 0 and self.bc_size >= c.batch_size:
+        if self._pairs_on and self.bc_size >= c.batch_size:
             bc = torch.from_numpy(self._bc_np[self._srng.integers(0, self.bc_size, c.batch_size)])
         if c.backward == 'manual':
-            grads, loss, q = self._manual_grads(bt[:, :d], bt[:, d:d + n], yt, bc)
-            return self._apply_grads(grads, loss, q)
+            grads, loss, q, model_fit = self._manual_grads(bt[:, :d], bt[:, d:d + n], yt, bc)
+            return self._apply_grads(grads, loss, q, model_fit)
         q, _, _, _ = self.q_terms(bt[:, :d], bt[:, d:d + n])
         if c.loss == 'mse':
             loss = torch.nn.functional.mse_loss(q, yt)
         else:
             loss = torch.nn.functional.huber_loss(q, yt, delta=c.huber_delta)
-        total = loss if bc is None else loss + c.hindsight_bc * self._bc_error(bc)
+        total = loss if bc is None else loss + self._pair_loss(bc)
         return self._apply(total, q, loss)
 
-    def _bc_error(self, bc: torch.Tensor) -> torch.Tensor:
-        """The hindsight_bc term over (s | a) pairs, both normalised (autograd reference):
-        mean ||mu(s) - a||^2, or (hindsight_bc_loss='bce') the summed cross-entropy of the
-        logistic output against a as a soft label."""
-        z = self.net.mu_forward(bc[:, :self.obs_dim]) * self.config.mu_slope
-        a = bc[:, self.obs_dim:]
-        if self.config.hindsight_bc_loss == 'bce':
-            return torch.nn.functional.binary_cross_entropy_with_logits(
-                z, a, reduction='none').sum(1).mean()
-        return (torch.sigmoid(z) - a).square().sum(1).mean()
+    def _pair_loss(self, bc: torch.Tensor) -> torch.Tensor:
+        """The terms on (s | a) pairs, both normalised (autograd reference of the manual
+        gradients): hindsight_bc * (mean ||mu(s) - a||^2, or with hindsight_bc_loss='bce' the
+        summed cross-entropy of the logistic output against a as a soft label), and with
+        hindsight_model the forward model's fit mean ||f(a) - s||^2 plus hindsight_model *
+        mean ||f(mu(s)) - s||^2 through a frozen f (the distal teacher moves mu only)."""
+        c = self.config
+        s, a = bc[:, :self.obs_dim], bc[:, self.obs_dim:]
+        z = self.net.mu_forward(s) * c.mu_slope
+        total = torch.zeros(())
+        if c.hindsight_bc > 0:
+            if c.hindsight_bc_loss == 'bce':
+                err = torch.nn.functional.binary_cross_entropy_with_logits(z, a, reduction='none')
+            else:
+                err = (torch.sigmoid(z) - a).square()
+            total = total + c.hindsight_bc * err.sum(1).mean()
+        if c.hindsight_model > 0:
+            net = self.net
+            fit = _mlp(a, net.model_weights, net.model_biases)
+            frozen = _mlp(torch.sigmoid(z), [w.detach() for w in net.model_weights],
+                          [b.detach() for b in net.model_biases])
+            total = total + (fit - s).square().sum(1).mean() + \
+                c.hindsight_model * (frozen - s).square().sum(1).mean()
+        return total
 
     def _manual_grads(self, s: torch.Tensor, a: torch.Tensor, y: torch.Tensor,
                       bc: torch.Tensor | None = None):
         """Loss gradients of the net by hand (no autograd graph): ~half the ops' cost.
 
-        Same maths as ``q_terms`` + the TD loss (+ hindsight_bc * ``_bc_error`` on the pairs
-        bc, run through mu as extra rows: in the gradients, not in the returned loss, which
-        stays the TD loss); ``test_naf_model`` checks it against autograd.
+        Same maths as ``q_terms`` + the TD loss (+ ``_pair_loss`` on the pairs bc, run
+        through mu as extra rows: in the gradients, not in the returned loss, which stays the
+        TD loss); ``test_naf_model`` checks it against autograd.
+        Returns (grads in net.parameters() order, TD loss, q, forward model's fit or None).
         """
         c = self.config
         n = self.act_dim
@@ -795,20 +840,53 @@ class NAFAgent:
         if c.l_preact_clip > 0:
             dout_vl[:, 1:] *= (raw.abs() <= c.l_preact_clip)
         dout_mu = d_mu_pre
-        if bc is not None:   # hindsight_bc * mean ||mu - a||^2 on the pair rows (mu only)
+        model_grads, model_fit = [], None
+        if bc is not None:   # the pair rows (mu only): hindsight_bc, hindsight_model
             mu_bc = mu_all[bsz:]
             nb = mu_bc.shape[0]
-            d_bc = mu_bc - bc[:, self.obs_dim:]
-            if c.hindsight_bc_loss == 'bce':      # d/dz of the cross-entropy: m (mu - a)
-                d_bc.mul_(c.hindsight_bc * c.mu_slope / nb)
-            else:                                 # 2 m mu (1 - mu) (mu - a)
-                d_bc.mul_(torch.addcmul(mu_bc, mu_bc, mu_bc, value=-1.0)).mul_(
-                    2.0 * c.hindsight_bc * c.mu_slope / nb)
+            s_bc, a_bc = bc[:, :self.obs_dim], bc[:, self.obs_dim:]
+            dmu_dz = torch.addcmul(mu_bc, mu_bc, mu_bc, value=-1.0).mul_(c.mu_slope)
+            d_bc = None
+            if c.hindsight_bc > 0:
+                d_bc = mu_bc - a_bc
+                if c.hindsight_bc_loss == 'bce':      # d/dz of the cross-entropy: m (mu - a)
+                    d_bc.mul_(c.hindsight_bc * c.mu_slope / nb)
+                else:                                 # 2 m mu (1 - mu) (mu - a)
+                    d_bc.mul_(dmu_dz).mul_(2.0 * c.hindsight_bc / nb)
+            if c.hindsight_model > 0:
+                d_mu_model, model_grads, model_fit = self._model_grads(a_bc, mu_bc, s_bc)
+                d_mu_model.mul_(dmu_dz)
+                d_bc = d_mu_model if d_bc is None else d_bc.add_(d_mu_model)
             dout_mu = torch.cat([d_mu_pre, d_bc], 0)
-        # ---- MLP backward, in net.parameters() order: mu's weights, biases, vl's weights, biases
+        # ---- MLP backward, in net.parameters() order: mu's weights, biases, vl's weights,
+        # biases (then the forward model's)
         gw_mu, gb_mu = _mlp_grads(hm, self._mu_wd, dout_mu)
         gw_vl, gb_vl = _mlp_grads(hv, self._vl_wd, dout_vl)
-        return gw_mu + gb_mu + gw_vl + gb_vl, loss, q
+        return gw_mu + gb_mu + gw_vl + gb_vl + model_grads, loss, q, model_fit
+
+    def _model_grads(self, a: torch.Tensor, mu: torch.Tensor, s: torch.Tensor):
+        """Forward model f (hindsight_model), by hand: rows [a | mu(s)] in one pass; f's own
+        gradients from the fit rows only (mean ||f(a) - s||^2), the distal teacher's gradient
+        hindsight_model * d mean ||f(mu) - s||^2 / d mu from the mu rows only (f frozen for
+        it). Returns (that gradient wrt mu, f's [weights + biases] gradients, the fit)."""
+        ws, bs = self._model_wd, self._model_bd
+        nb = a.shape[0]
+        x = torch.cat([a, mu], 0)
+        hs = [x]
+        for i in range(len(ws) - 1):
+            x = torch.relu(torch.addmm(bs[i], x, ws[i]))
+            hs.append(x)
+        res = torch.addmm(bs[-1], x, ws[-1]).sub_(torch.cat([s, s], 0))
+        fit = res[:nb].square().sum(1).mean()
+        dz = torch.cat([res[:nb] * (2.0 / nb), res[nb:] * (2.0 * self.config.hindsight_model / nb)], 0)
+        gw, gb = [None] * len(ws), [None] * len(ws)
+        for i in range(len(ws) - 1, -1, -1):
+            gw[i] = torch.mm(hs[i][:nb].t(), dz[:nb])
+            gb[i] = dz[:nb].sum(0)
+            dz = torch.mm(dz, ws[i].t())
+            if i:
+                dz = torch.ops.aten.threshold_backward(dz, hs[i], 0)
+        return dz[nb:], gw + gb, fit
 
     def _apply(self, total: torch.Tensor, q: torch.Tensor, loss: torch.Tensor | None = None
                ) -> dict:
@@ -819,8 +897,10 @@ class NAFAgent:
         total.backward()
         return self._apply_grads([p.grad for p in self._params], total if loss is None else loss, q)
 
-    def _apply_grads(self, grads, loss: torch.Tensor, q: torch.Tensor) -> dict:
-        """Mask cross-block grads, non-finite guard, optional clipping, fused Adam, target."""
+    def _apply_grads(self, grads, loss: torch.Tensor, q: torch.Tensor,
+                     model_fit: torch.Tensor | None = None) -> dict:
+        """Mask cross-block grads, non-finite guard, optional clipping, fused Adam, target.
+        Reports the TD loss, mean q (and the grad norm, the forward model's fit if given)."""
         c = self.config
         params = self._params
         grads = list(grads)
@@ -829,11 +909,12 @@ class NAFAgent:
         found = self._found_inf
         found.zero_()
         torch._amp_foreach_non_finite_check_and_unscale_(grads, found, self._one)
+        vals = [loss.detach(), q.detach().mean(), found[0]]
         if c.grad_clip > 0:
-            gnorm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
-            stats = torch.stack([loss.detach(), q.detach().mean(), found[0], gnorm]).tolist()
-        else:
-            stats = torch.stack([loss.detach(), q.detach().mean(), found[0]]).tolist()
+            vals.append(torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads))))
+        if model_fit is not None:
+            vals.append(model_fit.detach())
+        stats = torch.stack(vals).tolist()     # the update's one host read
         if stats[2] != 0 or not (math.isfinite(stats[0]) and math.isfinite(stats[1])):
             for p in params:
                 p.grad = None
@@ -841,11 +922,13 @@ class NAFAgent:
                                  f'(update {self.updates}): loss={stats[0]}, mean q={stats[1]}, '
                                  f'non-finite gradients={bool(stats[2])}; weights left unchanged')
         out = {'loss': stats[0], 'q': stats[1]}
+        if model_fit is not None:
+            out['model_loss'] = stats[-1]
         if c.grad_clip > 0:
             out['grad_norm'] = stats[3]
             if stats[3] > c.grad_clip:
                 torch._foreach_mul_(grads, c.grad_clip / (stats[3] + 1e-6))
-        torch._foreach_add_(self._steps, 1)
+        self._step.add_(1)
         torch._fused_adam_(params, grads, self._exp_avgs, self._exp_avg_sqs, [], self._steps,
                            amsgrad=False, lr=self.current_lr(), beta1=self._betas[0], beta2=self._betas[1],
                            weight_decay=0.0, eps=c.adam_eps, maximize=False,

@@ -61,6 +61,11 @@ class AgentConfig:
                                      # exploration uses the online mu
     hindsight_bc: float = 0.0        # > 0: weight of a behaviour-cloning term on mu, fitted to
                                      # (achieved position, action) pairs (needs hindsight)
+    hindsight_model: float = 0.0     # > 0: weight of a 'distal teacher' term on mu: a forward
+                                     # model f(a) -> achieved observation is fitted to the same
+                                     # pairs, and mu is pulled to minimise ||f(mu(s)) - s||^2
+                                     # (a position error: blind to redundant directions)
+    hidden_model: list[int] = field(default_factory=lambda: [128, 128])   # f's hidden layers
     hindsight_bc_loss: str = 'mse'   # 'mse': ||mu - a||^2 | 'bce': cross-entropy of the logistic
                                      # output with a as a soft label (no vanishing gradient
                                      # where mu saturates at 0 or 1); same minimiser E[a | s]
@@ -108,7 +113,7 @@ class AgentConfig:
             if isinstance(v, float) and not math.isfinite(v):
                 raise ConfigError(f'{key}={v!r}: must be finite')
 
-        for key in ('hidden_mu', 'hidden_v', 'hidden_l'):
+        for key in ('hidden_mu', 'hidden_v', 'hidden_l', 'hidden_model'):
             v = getattr(self, key)
             need(isinstance(v, list) and len(v) >= 1 and all(isinstance(x, int) and x > 0 for x in v),
                  key, 'must be a non-empty list of positive integers')
@@ -136,6 +141,9 @@ class AgentConfig:
         need(self.hindsight_future >= 0, 'hindsight_future', 'must be >= 0')
         need(self.hindsight_bc >= 0, 'hindsight_bc', 'must be >= 0 (0 = off)')
         need(self.hindsight_bc_loss in ('mse', 'bce'), 'hindsight_bc_loss', "must be 'mse' or 'bce'")
+        need(self.hindsight_model >= 0, 'hindsight_model', 'must be >= 0 (0 = off)')
+        need(self.hindsight_model == 0 or self.hindsight, 'hindsight_model',
+             'needs hindsight=true (the model is fitted to the hindsight pairs)')
         need(self.hindsight_bc == 0 or self.hindsight, 'hindsight_bc',
              'needs hindsight=true (the pairs come from the hindsight relabelling)')
         need(0.0 <= self.policy_average < 1.0, 'policy_average', 'must be in [0, 1) (0 = off)')
