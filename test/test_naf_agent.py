@@ -465,3 +465,46 @@ def test_hindsight_bc_pairs_follow_the_dual_buffer_and_pull_mu_onto_them(tmp_pat
     assert off.bc_size == 0 and 'bc_buffer' not in off.state_dict(include_buffer=True)
     off.load_state(tmp_path / 'bc.pt')                     # pairs ignored, not an error
     assert off.bc_size == 0
+
+
+def test_hindsight_model_learns_the_forward_map_and_steers_mu_through_it(tmp_path):
+    # hindsight_model: the forward model f is fitted to the (achieved observation, action)
+    # pairs, and the distal-teacher term moves mu so that f(mu(s)) = s. Pairs from a known
+    # linear plant s = G a + c in which a has a redundant direction (3 actions, 2 coordinates):
+    # no single label exists, only the position error counts. No behaviour cloning here.
+    rng = np.random.default_rng(0)
+    G = np.array([[0.06, -0.06, 0.0], [0.03, 0.03, -0.06]])
+    c = np.array([0.0, 0.01])
+
+    def plant(a):
+        return G @ a + c
+
+    cfg = AgentConfig(warmup_steps=0, batch_size=16, buffer_capacity=4000, hindsight=True,
+                      hindsight_model=10.0, hidden_model=[32, 32], lr=0.003, lr_end=0.0)
+    ag = NAFAgent(2, 3, cfg, seed=0, obs_low=[-0.1, -0.1], obs_high=[0.1, 0.1])
+    assert ag.net.model_weights[0].shape == (3, 32) and ag.net.model_weights[-1].shape == (32, 2)
+    for ep in range(100):
+        for _ in range(20):
+            a = rng.uniform(0.2, 0.8, 3)
+            ag.observe(plant(a), a, 5.0, plant(a), True)
+            ag.observe_achieved(plant(a), a)
+        ag.end_episode()
+    targets = [plant(rng.uniform(0.3, 0.7, 3)) for _ in range(50)]
+
+    def plant_error():   # m, of the real plant under mu
+        return float(np.mean([np.linalg.norm(plant(ag.mu(t)) - t) for t in targets]))
+
+    before = plant_error()
+    fits = [ag.update()['model_loss'] for _ in range(1500)]
+    after = plant_error()
+    assert np.mean(fits[-100:]) < 0.05 * np.mean(fits[:100]), (fits[:3], fits[-3:])
+    assert after < 0.3 * before, (before, after)
+    # the model's weights are parameters of the net: checkpointed, and the next update agrees
+    b = NAFAgent.load(ag.save(tmp_path / 'model.pt'))
+    assert _same(list(b.net.model_weights), list(ag.net.model_weights))
+    assert ag.update() == b.update()
+    # an agent without the model has none, and a checkpoint with one does not fit it
+    off = NAFAgent(2, 3, AgentConfig(hindsight=True), seed=0)
+    assert len(off.net.model_weights) == 0
+    with pytest.raises(CheckpointError, match='does not fit'):
+        off.load_state(tmp_path / 'model.pt')

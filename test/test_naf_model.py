@@ -124,7 +124,8 @@ def test_overrides_parsed_to_field_types():
     ('gamma=1.5', 'gamma'), ('lr=-1', 'lr'), ('target_update=sometimes', 'target_update'),
     ('hidden_mu=[32, -1]', 'hidden_mu'), ('curriculum=maybe', 'true/false'), ('lr', 'key=value'),
     ('hidden_l=[32, 32, 32]', 'same number of layers'), ('lr=.nan', 'finite'),
-    ('hindsight_bc=-1', 'hindsight_bc'), ('hindsight_bc=1', 'needs hindsight=true'), ('hindsight_bc_loss=l1', 'hindsight_bc_loss'),
+    ('hindsight_bc=-1', 'hindsight_bc'), ('hindsight_bc=1', 'needs hindsight=true'), ('hindsight_bc_loss=l1', 'hindsight_bc_loss'), ('hindsight_model=1', 'needs hindsight=true'),
+    ('hidden_model=[]', 'hidden_model'),
 ])
 def test_config_errors_are_clear(override, words):
     with pytest.raises(ConfigError) as e:
