@@ -18,6 +18,7 @@ last excitation still held).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -57,6 +58,11 @@ def reward(prev_distance: float, new_distance: float, step_index: int, threshold
     return -1.0, False
 
 
+def _xyz(v) -> tuple[float, float, float]:
+    x, y, z = np.asarray(v, dtype=np.float64).reshape(3).tolist()
+    return x, y, z
+
+
 def hindsight_transition(point_mass, step_index: int, threshold: float, success_reward: float,
                          dimension: int = 3, goal=None, previous_point_mass=None):
     """A step that moved P from previous_point_mass to point_mass, relabelled with another
@@ -68,17 +74,21 @@ def hindsight_transition(point_mass, step_index: int, threshold: float, success_
     strategy: a position P reached later in the episode): the distances to it decide, and
     previous_point_mass is needed. Used by the learner during training only; the policy still
     sees nothing but the target."""
-    p = np.array(point_mass, dtype=np.float64).reshape(3)
+    # plain floats, not small numpy arrays: the trainer calls this up to 1 + k times per step
+    px, py, pz = _xyz(point_mass)
     if dimension == 2:     # P moves in the plane y = 0; so do targets
-        p[1] = 0.0
-    target = p.copy() if goal is None else np.array(goal, dtype=np.float64).reshape(3)
+        py = 0.0
+    tx, ty, tz = (px, py, pz) if goal is None else _xyz(goal)
     if dimension == 2:
-        target[1] = 0.0
-    new = float(np.linalg.norm(p - target))
-    prev = float('inf') if previous_point_mass is None else float(
-        np.linalg.norm(np.asarray(previous_point_mass, dtype=np.float64).reshape(3) - target))
+        ty = 0.0
     if goal is not None and previous_point_mass is None:
         raise ValueError('a relabelled goal needs previous_point_mass')
+    new = math.sqrt((px - tx) ** 2 + (py - ty) ** 2 + (pz - tz) ** 2)
+    prev = float('inf')
+    if previous_point_mass is not None:
+        qx, qy, qz = _xyz(previous_point_mass)
+        prev = math.sqrt((qx - tx) ** 2 + (qy - ty) ** 2 + (qz - tz) ** 2)
+    target = np.array((tx, ty, tz), dtype=np.float64)
     r, terminal = reward(prev, new, max(1, int(step_index)), threshold, success_reward,
                          MIN_DECREASE)
     return target, r, terminal

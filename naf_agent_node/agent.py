@@ -92,18 +92,9 @@ class NAFNet(torch.nn.Module):
         vl_in = obs_dim + (n if self.l_input_action else 0)
         self.hidden_mu = list(cfg.hidden_mu)
         self.hidden_vl = list(zip(cfg.hidden_v, cfg.hidden_l))
-        self.mu_weights, self.mu_biases = torch.nn.ParameterList(), torch.nn.ParameterList()
-        self.vl_weights, self.vl_biases = torch.nn.ParameterList(), torch.nn.ParameterList()
         # mu: s -> hidden_mu -> n
-        prev = obs_dim
-        for size in self.hidden_mu + [n]:
-            w, b = torch.empty(prev, size), torch.empty(size)
-            bound = 1.0 / math.sqrt(prev)      # torch.nn.Linear's default init
-            w.uniform_(-bound, bound)
-            b.uniform_(-bound, bound)
-            self.mu_weights.append(torch.nn.Parameter(w))
-            self.mu_biases.append(torch.nn.Parameter(b))
-            prev = size
+        self.mu_weights, self.mu_biases = _dense_layers([obs_dim] + self.hidden_mu + [n])
+        self.vl_weights, self.vl_biases = torch.nn.ParameterList(), torch.nn.ParameterList()
         # V | L, block-diagonal: V sees s only; L sees s (and a with l_input='as')
         masks = []
         prev_sizes = None
@@ -132,17 +123,8 @@ class NAFNet(torch.nn.Module):
         for i, m in enumerate(masks):
             self.register_buffer(f'vl_mask{i}', m, persistent=False)
         # forward model f: action (normalised) -> the observation it achieves (normalised)
-        self.model_weights, self.model_biases = torch.nn.ParameterList(), torch.nn.ParameterList()
-        if cfg.hindsight_model > 0:
-            prev = n
-            for size in list(cfg.hidden_model) + [obs_dim]:
-                w, b = torch.empty(prev, size), torch.empty(size)
-                bound = 1.0 / math.sqrt(prev)
-                w.uniform_(-bound, bound)
-                b.uniform_(-bound, bound)
-                self.model_weights.append(torch.nn.Parameter(w))
-                self.model_biases.append(torch.nn.Parameter(b))
-                prev = size
+        self.model_weights, self.model_biases = _dense_layers(
+            [n] + list(cfg.hidden_model) + [obs_dim] if cfg.hindsight_model > 0 else [])
 
     def param_masks(self) -> list:
         """Per parameter (``parameters()`` order): its block mask, or None (unmasked)."""
@@ -160,24 +142,46 @@ class NAFNet(torch.nn.Module):
         return torch.cat([self.mu_forward(x[:, :self.obs_dim]), self.vl_forward(x)], 1)
 
 
-def _mlp(x, ws, bs):
-    last = len(ws) - 1
-    for i in range(last):
+def _dense_layers(sizes: list) -> tuple:
+    """(weights, biases) ParameterLists of an MLP through these sizes (torch.nn.Linear's
+    default init; weights stored (in, out) for addmm). sizes [] gives none."""
+    ws, bs = torch.nn.ParameterList(), torch.nn.ParameterList()
+    for prev, size in zip(sizes[:-1], sizes[1:]):
+        bound = 1.0 / math.sqrt(prev)
+        ws.append(torch.nn.Parameter(torch.empty(prev, size).uniform_(-bound, bound)))
+        bs.append(torch.nn.Parameter(torch.empty(size).uniform_(-bound, bound)))
+    return ws, bs
+
+
+def _mlp(x, ws, bs, hs: list | None = None):
+    """ReLU MLP (linear output); hs, if given, collects each layer's input (for the
+    hand-written backward)."""
+    for i in range(len(ws) - 1):
+        if hs is not None:
+            hs.append(x)
         x = torch.relu(torch.addmm(bs[i], x, ws[i]))
-    return torch.addmm(bs[last], x, ws[last])
+    if hs is not None:
+        hs.append(x)
+    return torch.addmm(bs[-1], x, ws[-1])
 
 
-def _mlp_grads(hs: list, ws: list, dout: torch.Tensor) -> tuple[list, list]:
+def _mlp_grads(hs: list, ws: list, dout: torch.Tensor, rows: int | None = None,
+               input_grad: bool = False) -> tuple[list, list, torch.Tensor | None]:
     """Weight and bias gradients of a ReLU MLP from its layer inputs hs (hs[0] = the input,
-    hs[i] = relu output of layer i-1) and the output's gradient dout."""
+    hs[i] = relu output of layer i-1) and the output's gradient dout; with rows, from the
+    first rows only (the rest only carry a gradient to the input); with input_grad, also
+    the gradient wrt the input, else None."""
     gw, gb = [None] * len(ws), [None] * len(ws)
     dz = dout
     for i in range(len(ws) - 1, -1, -1):
-        gw[i] = torch.mm(hs[i].t(), dz)
-        gb[i] = dz.sum(0)
-        if i:
-            dz = torch.ops.aten.threshold_backward(torch.mm(dz, ws[i].t()), hs[i], 0)
-    return gw, gb
+        h, g = (hs[i], dz) if rows is None else (hs[i][:rows], dz[:rows])
+        gw[i] = torch.mm(h.t(), g)
+        gb[i] = g.sum(0)
+        if i or input_grad:
+            dz = torch.mm(dz, ws[i].t())
+            if i:
+                dz = torch.ops.aten.threshold_backward(dz, hs[i], 0)
+    return gw, gb, dz if input_grad else None
 
 
 def fused_layout_to_split(tensors: list, obs_dim: int, act_dim: int, cfg: AgentConfig) -> list:
@@ -772,21 +776,17 @@ class NAFAgent:
         n = self.act_dim
         bsz = s.shape[0]
         # ---- forward: mu on the batch (+ the pair rows), V | L on the batch
-        hm = [s if bc is None else torch.cat([s, bc[:, :self.obs_dim]], 0)]
-        hv = [torch.cat([s, a], 1) if self.net.l_input_action else s]
-        outs = []
-        for hs, ws, bs in ((hm, self._mu_wd, self._mu_bd), (hv, self._vl_wd, self._vl_bd)):
-            x = hs[0]
-            for i in range(len(ws) - 1):
-                x = torch.relu(torch.addmm(bs[i], x, ws[i]))
-                hs.append(x)
-            outs.append(torch.addmm(bs[-1], x, ws[-1]))
+        hm, hv = [], []
+        out_mu = _mlp(s if bc is None else torch.cat([s, bc[:, :self.obs_dim]], 0),
+                      self._mu_wd, self._mu_bd, hm)
+        out_vl = _mlp(torch.cat([s, a], 1) if self.net.l_input_action else s,
+                      self._vl_wd, self._vl_bd, hv)
         # ---- head: Q = V - 1/2 ||L^T (a - mu)||^2
-        mu_all = mu = torch.sigmoid(outs[0] * c.mu_slope)
+        mu_all = mu = torch.sigmoid(out_mu * c.mu_slope)
         if bc is not None:   # the pair rows' mu is used below; the head sees the batch only
             mu = mu_all[:bsz]
-        v = outs[1][:, 0]
-        raw = outs[1][:, 1:]
+        v = out_vl[:, 0]
+        raw = out_vl[:, 1:]
         if c.l_preact_clip > 0:
             raw_c = raw.clamp(-c.l_preact_clip, c.l_preact_clip)
         else:
@@ -860,8 +860,8 @@ class NAFAgent:
             dout_mu = torch.cat([d_mu_pre, d_bc], 0)
         # ---- MLP backward, in net.parameters() order: mu's weights, biases, vl's weights,
         # biases (then the forward model's)
-        gw_mu, gb_mu = _mlp_grads(hm, self._mu_wd, dout_mu)
-        gw_vl, gb_vl = _mlp_grads(hv, self._vl_wd, dout_vl)
+        gw_mu, gb_mu, _ = _mlp_grads(hm, self._mu_wd, dout_mu)
+        gw_vl, gb_vl, _ = _mlp_grads(hv, self._vl_wd, dout_vl)
         return gw_mu + gb_mu + gw_vl + gb_vl + model_grads, loss, q, model_fit
 
     def _model_grads(self, a: torch.Tensor, mu: torch.Tensor, s: torch.Tensor):
@@ -869,24 +869,15 @@ class NAFAgent:
         gradients from the fit rows only (mean ||f(a) - s||^2), the distal teacher's gradient
         hindsight_model * d mean ||f(mu) - s||^2 / d mu from the mu rows only (f frozen for
         it). Returns (that gradient wrt mu, f's [weights + biases] gradients, the fit)."""
-        ws, bs = self._model_wd, self._model_bd
+        ws = self._model_wd
         nb = a.shape[0]
-        x = torch.cat([a, mu], 0)
-        hs = [x]
-        for i in range(len(ws) - 1):
-            x = torch.relu(torch.addmm(bs[i], x, ws[i]))
-            hs.append(x)
-        res = torch.addmm(bs[-1], x, ws[-1]).sub_(torch.cat([s, s], 0))
+        hs = []
+        res = _mlp(torch.cat([a, mu], 0), ws, self._model_bd, hs).sub_(torch.cat([s, s], 0))
         fit = res[:nb].square().sum(1).mean()
-        dz = torch.cat([res[:nb] * (2.0 / nb), res[nb:] * (2.0 * self.config.hindsight_model / nb)], 0)
-        gw, gb = [None] * len(ws), [None] * len(ws)
-        for i in range(len(ws) - 1, -1, -1):
-            gw[i] = torch.mm(hs[i][:nb].t(), dz[:nb])
-            gb[i] = dz[:nb].sum(0)
-            dz = torch.mm(dz, ws[i].t())
-            if i:
-                dz = torch.ops.aten.threshold_backward(dz, hs[i], 0)
-        return dz[nb:], gw + gb, fit
+        dout = torch.cat([res[:nb] * (2.0 / nb),
+                          res[nb:] * (2.0 * self.config.hindsight_model / nb)], 0)
+        gw, gb, d_in = _mlp_grads(hs, ws, dout, rows=nb, input_grad=True)
+        return d_in[nb:], gw + gb, fit
 
     def _apply(self, total: torch.Tensor, q: torch.Tensor, loss: torch.Tensor | None = None
                ) -> dict:
