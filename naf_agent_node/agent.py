@@ -1081,6 +1081,14 @@ class NAFAgent:
         try:
             if st.get('version') == 1:
                 st = self._split_fused_layout(st)
+            has_model = any(k.startswith('model_weights.') for k in st['net'])
+            if has_model != bool(len(self.net.model_weights)):
+                raise CheckpointError(
+                    f'{path}: checkpoint does not fit this agent: it was saved '
+                    f'{"with" if has_model else "without"} the forward model of hindsight_model, '
+                    f'this agent has {"none" if has_model else "one"} (hindsight_model='
+                    f'{self.config.hindsight_model}); load it with its own config '
+                    f'(NAFAgent.load(path)) or set hindsight_model to match')
             self.net.load_state_dict(st['net'])
             self.target.load_state_dict(st['target'])
             self.optim.load_state_dict(st['optim'])

@@ -506,5 +506,8 @@ def test_hindsight_model_learns_the_forward_map_and_steers_mu_through_it(tmp_pat
     # an agent without the model has none, and a checkpoint with one does not fit it
     off = NAFAgent(2, 3, AgentConfig(hindsight=True), seed=0)
     assert len(off.net.model_weights) == 0
-    with pytest.raises(CheckpointError, match='does not fit'):
+    with pytest.raises(CheckpointError, match='saved with the forward model'):
         off.load_state(tmp_path / 'model.pt')
+    with pytest.raises(CheckpointError, match='saved without the forward model'):
+        ag.load_state(off.save(tmp_path / 'no_model.pt'))
+    assert NAFAgent.load(tmp_path / 'no_model.pt').config.hindsight_model == 0   # own config
