@@ -56,11 +56,13 @@ replay:                     # dual buffer: episode buffer -> back buffer at epis
                             # pair per env step, a ring of buffer_capacity pairs). 0 = off
   hindsight_bc_loss: mse    # mse: ||mu - a||^2 | bce: cross-entropy of mu's logistic output
                             # with a as a soft label (does not stall where mu saturates)
-  hindsight_model: 0.0      # > 0: a forward model f(a) -> achieved observation is fitted to
+  hindsight_model: 1000.0   # > 0: a forward model f(a) -> achieved observation is fitted to
                             # the same pairs, and mu is also trained to minimise
                             # ||f(mu(s)) - s||^2 with this weight (a 'distal teacher', Jordan &
                             # Rumelhart 1992): a landing error, blind to the redundant
-                            # directions in which the pair labels disagree. 0 = off
+                            # directions in which the pair labels disagree. 0 = off. At 1000
+                            # this term dominates mu's gradient (docs/RESULTS.md 2d); the
+                            # NAF-only figures are one --set away (hindsight_model=0)
   hidden_model: [128, 128]  # f's hidden ReLU layers
   buffer_capacity: 50000
   episode_buffer_capacity: 5000

@@ -108,6 +108,10 @@ def test_default_yaml_loads_and_matches_paper():
     # 0.05) after 50k steps; the paper's values stay one --set away
     assert cfg.ou_sigma_end == 0.02 and cfg.ou_anneal_steps == 50000
     assert AgentConfig().ou_sigma_end == 0.05
+    # session 5: mu also trained through a learned forward model (docs/RESULTS.md 2d); the
+    # dataclass (paper) default has no model
+    assert cfg.hindsight_model == 1000.0 and cfg.hidden_model == [128, 128]
+    assert AgentConfig().hindsight_model == 0.0
     assert cfg.mu_slope == 0.1 and cfg.target_update == 'episode'
 
 
