@@ -11,6 +11,10 @@
     # capacity check: the same mu architecture fitted by plain regression to static-optimisation
     # excitations (no RL), then evaluated the same way
     .venv/bin/python bench/diag_policy_error.py --env point2d_6 --fit-static 4000
+    # the checkpoint's mu after an offline distal teacher on its pairs (a forward model
+    # fitted for F_EPOCHS, then mu trained through it for MU_EPOCHS): what hindsight_model does
+    .venv/bin/python bench/diag_policy_error.py --env point3d_8 --checkpoint RUN/checkpoint_final.pt \
+        --fit-distal 100 30
     # hindsight_bc pairs of a checkpoint: where do the label excitations and mu(P) land,
     # measured from rest, for sampled (achieved position P, excitation) pairs; with
     # --fit-pairs a fresh mu is also fitted to all the checkpoint's pairs by plain regression
@@ -90,6 +94,63 @@ def fit_static(env, n_targets, seed, epochs, overrides=(), lr=1e-3, lr_end=None)
                   lr_end, lambda obs: (np.asarray(obs, dtype=np.float64) - centre) / half)
 
 
+def mlp_net(inputs, hidden, outputs):
+    import torch
+    layers, prev = [], inputs
+    for h in hidden:
+        layers += [torch.nn.Linear(prev, h), torch.nn.ReLU()]
+        prev = h
+    return torch.nn.Sequential(*layers, torch.nn.Linear(prev, outputs))
+
+
+def fit_distal(agent, seed, model_epochs, mu_epochs, lr=3e-4, hidden=(128, 128)):
+    """Offline distal teacher on a checkpoint's hindsight pairs (what hindsight_model does
+    online): a forward model f(a) -> P fitted to the pairs (batch 256, lr 1e-3 decayed),
+    then the checkpoint's own mu trained to minimise ||f(mu(P)) - P||^2 (f frozen; batch
+    64). Returns (policy obs -> excitation, f's RMSE on 5000 held-out pairs in mm)."""
+    import torch
+    d, n, m = agent.obs_dim, agent.act_dim, agent.config.mu_slope
+    pairs = agent.bc_buffer[:agent.bc_size].clone()
+    torch.manual_seed(seed)
+    perm = torch.randperm(pairs.shape[0])
+    val, train = pairs[perm[:5000]], pairs[perm[5000:]]
+    f = mlp_net(n, hidden, d)
+    opt = torch.optim.Adam(f.parameters(), lr=1e-3)
+    total = model_epochs * (train.shape[0] // 256)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: max(0.02, 1 - k / total))
+    for _ in range(model_epochs):
+        p = train[torch.randperm(train.shape[0])]
+        for k in range(0, p.shape[0] - 255, 256):
+            loss = (f(p[k:k + 256, d:]) - p[k:k + 256, :d]).square().sum(1).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+    f.requires_grad_(False)
+    half_mm = 1000.0 / agent._obs_inv_half[:d]
+    with torch.no_grad():
+        f_rmse = float(np.sqrt((((f(val[:, d:]) - val[:, :d]).numpy() * half_mm) ** 2).sum(1).mean()))
+    mu = mlp_net(d, agent.config.hidden_mu, n)
+    with torch.no_grad():   # start from the checkpoint's mu (weights stored (in, out))
+        for lin, w, b in zip(mu[::2], agent.net.mu_weights, agent.net.mu_biases):
+            lin.weight.copy_(w.t())
+            lin.bias.copy_(b)
+    opt = torch.optim.Adam(mu.parameters(), lr=lr)
+    for _ in range(mu_epochs):
+        p = train[torch.randperm(train.shape[0])]
+        for k in range(0, p.shape[0] - 63, 64):
+            loss = (f(torch.sigmoid(m * mu(p[k:k + 64, :d]))) - p[k:k + 64, :d]).square().sum(1).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+    def policy(obs):
+        with torch.no_grad():
+            z = torch.tensor(agent.normalize_obs(obs), dtype=torch.float32)
+            return agent.action_low + agent._scale * torch.sigmoid(m * mu(z[None]))[0].numpy()
+    return policy, f_rmse
+
+
 def fit_mu(x, y, seed, epochs, overrides=(), lr=1e-3, lr_end=None, scale=None):
     """A fresh mu of config/agent.yaml's architecture (hidden_mu, logistic slope) fitted by
     plain regression to excitations y (N, n) at scaled observations x (N, d); returns a
@@ -101,12 +162,7 @@ def fit_mu(x, y, seed, epochs, overrides=(), lr=1e-3, lr_end=None, scale=None):
     x = torch.tensor(np.asarray(x), dtype=torch.float32)
     y = torch.tensor(np.asarray(y), dtype=torch.float32)
     torch.manual_seed(seed)
-    layers, prev = [], x.shape[1]
-    for h in cfg.hidden_mu:
-        layers += [torch.nn.Linear(prev, h), torch.nn.ReLU()]
-        prev = h
-    layers.append(torch.nn.Linear(prev, y.shape[1]))
-    net = torch.nn.Sequential(*layers)
+    net = mlp_net(x.shape[1], cfg.hidden_mu, y.shape[1])
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     m = cfg.mu_slope
     total = epochs * ((x.shape[0] + 31) // 32)
@@ -178,6 +234,9 @@ def main(argv=None):
     p.add_argument('--fit-pairs', action='store_true',
                    help="with --pair-check: evaluate a fresh mu fitted to all the checkpoint's "
                         'pairs instead of the checkpoint itself')
+    p.add_argument('--fit-distal', nargs=2, type=int, default=None, metavar=('F_EPOCHS', 'MU_EPOCHS'),
+                   help="with one --checkpoint: evaluate its mu after an offline distal teacher "
+                        "on its pairs (fit_distal) instead of the checkpoint itself")
     p.add_argument('--seed', type=int, default=0)
     args = p.parse_args(argv)
     from naf_agent_node.envutil import make_env
@@ -201,6 +260,12 @@ def main(argv=None):
                                 args.epochs, args.set, args.lr, args.lr_end, ag.normalize_obs)
                 out['source'] = f'mu fitted to the {ag.bc_size} pairs of {args.checkpoint[0]}'
                 out['pair_check_fitted'] = pair_check(env, ag, args.pair_check, args.seed, policy)
+        if args.fit_distal:
+            if len(agents) != 1:
+                p.error('--fit-distal takes one --checkpoint')
+            out['checkpoint_rmse_mm'] = rmse_mm(landing_errors(env, policy, args.episodes)[2])
+            policy, out['forward_model_rmse_mm'] = fit_distal(agents[0], args.seed, *args.fit_distal)
+            out['source'] = f'mu of {args.checkpoint[0]} after the offline distal teacher'
         if len(agents) > 1:   # each member alone, on the same targets
             out['members_rmse_mm'] = [
                 rmse_mm(landing_errors(env, lambda o, ag=ag: ag.act(o, explore=False),

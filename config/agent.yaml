@@ -1,14 +1,18 @@
 # NAF agent hyper-parameters: ONE set for every environment (the paper did the same).
-# These are the benchmark's settings (docs/RESULTS.md): the paper's values plus six changes,
+# These are the benchmark's settings (docs/RESULTS.md): the paper's values plus seven changes,
 # each measured to help: observations scaled to [-1, 1], hindsight relabelling ('final' +
 # 4 'future' copies per step), a linear lr decay, a regression of mu onto (achieved position,
-# excitation) pairs (hindsight_bc), a 128-wide mu, and the OU sigma annealed to 0.02 over 50k
-# steps (paper: to 0.05 over the run). The d_thres curriculum is available but
+# excitation) pairs (hindsight_bc), a 128-wide mu, the OU sigma annealed to 0.02 over 50k
+# steps (paper: to 0.05 over the run), and mu trained through a forward model learned from
+# the same pairs (hindsight_model, session 5). The d_thres curriculum is available but
 # off (no consistent gain once hindsight was on). The paper's reference configuration is
 #   --set obs_normalize=false --set hindsight=false --set lr_end=0 --set hindsight_bc=0
-#   --set 'hidden_mu=[32,32]' --set ou_sigma_end=0.05 --set ou_anneal_steps=100000
-# The session-3 config (faster: 1130 instead of 721 steps/s on point2d_6, less precise) is
-#   --set hindsight_bc=0 --set 'hidden_mu=[32,32]' --set ou_sigma_end=0.05 --set ou_anneal_steps=100000
+#   --set hindsight_model=0 --set 'hidden_mu=[32,32]' --set ou_sigma_end=0.05
+#   --set ou_anneal_steps=100000
+# The session-4 config (mu learned from Q and the regression only) is --set hindsight_model=0.
+# The session-3 config (faster, less precise) is
+#   --set hindsight_model=0 --set hindsight_bc=0 --set 'hidden_mu=[32,32]'
+#   --set ou_sigma_end=0.05 --set ou_anneal_steps=100000
 # Read by `python -m naf_agent_node.train` and by the ROS agent node (naf_agent_node).
 # Sections are for reading only: they are flattened, so every key is unique across them.
 # Override from the command line: --set key=value (e.g. --set lr=0.001 --set hidden_mu=[64,64]).
