@@ -4,12 +4,17 @@ Model: three MLPs of the state s -- mu(s) (reduced-slope logistic output), V(s) 
 output) and L(s) ((n^2+n)/2 outputs, lower-triangular, strictly positive diagonal) -- with
 Q(s, a) = V(s) - 1/2 ||L(s)^T (a - mu(s))||^2, i.e. P = L L^T is never formed.
 
-Speed: the three networks are fused layer by layer into ONE block-diagonal MLP (one matmul
-per layer for all three). Off-diagonal blocks start at zero and their gradients are masked
-to zero, so (with Adam, no weight decay) they stay exactly zero: mathematically it is three
-separate networks. Replay lives in one preallocated float32 tensor (one ``index_select`` per
-batch), acting runs mu's block in numpy on views of the parameters (no autograd, no torch
-dispatch), and an update does a single host read (loss, q, grad-norm) which is also the
+Beyond the paper (each an option, measured in docs/RESULTS.md): observation scaling,
+hindsight relabelling, a regression of mu onto (achieved position, action) pairs
+(hindsight_bc) and a forward model f(a) -> achieved observation, learned from the same pairs,
+through which mu is trained to land on its target (hindsight_model, a 'distal teacher').
+
+Speed: V and L are fused layer by layer into one block-diagonal MLP (one matmul per layer
+for both; off-diagonal blocks start at zero and their gradients are masked to zero, so with
+Adam and no weight decay they stay exactly zero); mu and f are plain MLPs. Gradients are
+hand-written (checked against autograd in test_naf_model.py). Replay lives in one
+preallocated float32 array, acting runs mu in numpy on views of the parameters (no torch
+dispatch), and an update does a single host read (loss, q, ...) which is also the
 non-finite guard.
 
 Dual buffer replay: ``observe`` writes to the stream's episode buffer; ``end_episode`` moves
