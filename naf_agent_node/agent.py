@@ -463,6 +463,7 @@ class NAFAgent:
         self._vl_bd = [b.detach() for b in net.vl_biases]
         self._model_wd = [w.detach() for w in net.model_weights]
         self._model_bd = [b.detach() for b in net.model_biases]
+        self._model_zero_grads = [torch.zeros_like(w) for w in self._model_wd + self._model_bd]
 
     @staticmethod
     def _mu_views_of(net: NAFNet) -> list:
@@ -845,7 +846,8 @@ class NAFAgent:
         if c.l_preact_clip > 0:
             dout_vl[:, 1:] *= (raw.abs() <= c.l_preact_clip)
         dout_mu = d_mu_pre
-        model_grads, model_fit = [], None
+        # no pair batch yet (the ring fills at episode ends): the forward model stands still
+        model_grads, model_fit = self._model_zero_grads, None
         if bc is not None:   # the pair rows (mu only): hindsight_bc, hindsight_model
             mu_bc = mu_all[bsz:]
             nb = mu_bc.shape[0]
@@ -891,7 +893,9 @@ class NAFAgent:
         for p in self._params:
             p.grad = None
         total.backward()
-        return self._apply_grads([p.grad for p in self._params], total if loss is None else loss, q)
+        # parameters the loss did not reach (the forward model without a pair batch): zeros
+        grads = [torch.zeros_like(p) if p.grad is None else p.grad for p in self._params]
+        return self._apply_grads(grads, total if loss is None else loss, q)
 
     def _apply_grads(self, grads, loss: torch.Tensor, q: torch.Tensor,
                      model_fit: torch.Tensor | None = None) -> dict:

@@ -1,4 +1,5 @@
 """NAF agent mechanics: target updates, dual buffer, OU schedule, streams, checkpoints, guards."""
+import dataclasses
 import json
 import os
 import pathlib
@@ -483,6 +484,16 @@ def test_hindsight_model_learns_the_forward_map_and_steers_mu_through_it(tmp_pat
                       hindsight_model=10.0, hidden_model=[32, 32], lr=0.003, lr_end=0.0)
     ag = NAFAgent(2, 3, cfg, seed=0, obs_low=[-0.1, -0.1], obs_high=[0.1, 0.1])
     assert ag.net.model_weights[0].shape == (3, 32) and ag.net.model_weights[-1].shape == (32, 2)
+    # updates before the pair ring holds a batch (it fills at episode ends; the ROS node can
+    # start updating first): the model stands still, both backward paths
+    for backward in ('manual', 'autograd'):
+        early = NAFAgent(2, 3, dataclasses.replace(cfg, backward=backward), seed=0)
+        for _ in range(20):
+            early.observe(plant(np.full(3, 0.5)), np.full(3, 0.5), 5.0, plant(np.full(3, 0.5)), True)
+        early.end_episode()
+        model0 = [w.detach().clone() for w in early.net.model_weights]
+        assert early.bc_size == 0 and 'model_loss' not in early.update()
+        assert _same(model0, list(early.net.model_weights))
     for ep in range(100):
         for _ in range(20):
             a = rng.uniform(0.2, 0.8, 3)
