@@ -179,8 +179,10 @@ def test_agent_killed_resumes_from_checkpoint_and_survives_a_truncated_one(tmp_p
         latest = NAFAgent.load(run / 'checkpoint_latest.pt')
         previous = NAFAgent.load(run / 'checkpoint_previous.pt')
         assert previous.total_steps < latest.total_steps
-        # At most one checkpoint interval of learning is lost.
-        assert 0 <= last_logged - latest.total_steps < interval + EPISODE_STEPS
+        # At most one checkpoint interval of learning is lost. A checkpoint is taken between
+        # steps, so it can be up to one episode newer than the last episode end logged (its
+        # running episode is counted in total_steps, logged only when it ends).
+        assert -EPISODE_STEPS < last_logged - latest.total_steps < interval + EPISODE_STEPS
         # A clean resume continues the counters and the noise schedule.
         resumed = start_agent(run, '-p', f'checkpoint:={run / "checkpoint_latest.pt"}',
                               name='agent_resumed',
