@@ -741,15 +741,16 @@ class NAFAgent:
             loss = torch.nn.functional.mse_loss(q, yt)
         else:
             loss = torch.nn.functional.huber_loss(q, yt, delta=c.huber_delta)
-        total = loss if bc is None else loss + self._pair_loss(bc)
+        total = loss if bc is None else loss + self._pair_loss(bc, bt[:, :d])
         return self._apply(total, q, loss)
 
-    def _pair_loss(self, bc: torch.Tensor) -> torch.Tensor:
+    def _pair_loss(self, bc: torch.Tensor, s_batch: torch.Tensor | None = None) -> torch.Tensor:
         """The terms on (s | a) pairs, both normalised (autograd reference of the manual
         gradients): hindsight_bc * (mean ||mu(s) - a||^2, or with hindsight_bc_loss='bce' the
         summed cross-entropy of the logistic output against a as a soft label), and with
         hindsight_model the forward model's fit mean ||f(a) - s||^2 plus hindsight_model *
-        mean ||f(mu(s)) - s||^2 through a frozen f (the distal teacher moves mu only)."""
+        mean ||f(mu(s)) - s||^2 through a frozen f (the distal teacher moves mu only), with
+        hindsight_model_batch plus the same mean over the TD batch's observations s_batch."""
         c = self.config
         s, a = bc[:, :self.obs_dim], bc[:, self.obs_dim:]
         z = self.net.mu_forward(s) * c.mu_slope
@@ -767,6 +768,11 @@ class NAFAgent:
                           [b.detach() for b in net.model_biases])
             total = total + (fit - s).square().sum(1).mean() + \
                 c.hindsight_model * (frozen - s).square().sum(1).mean()
+            if c.hindsight_model_batch:
+                mu_b = torch.sigmoid(self.net.mu_forward(s_batch) * c.mu_slope)
+                frozen_b = _mlp(mu_b, [w.detach() for w in net.model_weights],
+                                [b.detach() for b in net.model_biases])
+                total = total + c.hindsight_model * (frozen_b - s_batch).square().sum(1).mean()
         return total
 
     def _manual_grads(self, s: torch.Tensor, a: torch.Tensor, y: torch.Tensor,
@@ -861,7 +867,15 @@ class NAFAgent:
                 else:                                 # 2 m mu (1 - mu) (mu - a)
                     d_bc.mul_(dmu_dz).mul_(2.0 * c.hindsight_bc / nb)
             if c.hindsight_model > 0:
-                d_mu_model, model_grads, model_fit = self._model_grads(a_bc, mu_bc, s_bc)
+                if c.hindsight_model_batch:   # the distal term on the TD batch's s as well
+                    d_mu, model_grads, model_fit = self._model_grads(
+                        a_bc, s_bc, torch.cat([mu_bc, mu], 0), torch.cat([s_bc, s], 0),
+                        blocks=(nb, bsz))
+                    d_mu_pre = d_mu_pre.add_(d_mu[nb:].mul_(
+                        torch.addcmul(mu, mu, mu, value=-1.0).mul_(c.mu_slope)))
+                    d_mu_model = d_mu[:nb]
+                else:
+                    d_mu_model, model_grads, model_fit = self._model_grads(a_bc, s_bc, mu_bc, s_bc)
                 d_mu_model.mul_(dmu_dz)
                 d_bc = d_mu_model if d_bc is None else d_bc.add_(d_mu_model)
             dout_mu = torch.cat([d_mu_pre, d_bc], 0)
@@ -871,18 +885,25 @@ class NAFAgent:
         gw_vl, gb_vl, _ = _mlp_grads(hv, self._vl_wd, dout_vl)
         return gw_mu + gb_mu + gw_vl + gb_vl + model_grads, loss, q, model_fit
 
-    def _model_grads(self, a: torch.Tensor, mu: torch.Tensor, s: torch.Tensor):
-        """Forward model f (hindsight_model), by hand: rows [a | mu(s)] in one pass; f's own
-        gradients from the fit rows only (mean ||f(a) - s||^2), the distal teacher's gradient
-        hindsight_model * d mean ||f(mu) - s||^2 / d mu from the mu rows only (f frozen for
-        it). Returns (that gradient wrt mu, f's [weights + biases] gradients, the fit)."""
+    def _model_grads(self, a: torch.Tensor, s: torch.Tensor, mu: torch.Tensor,
+                     s_mu: torch.Tensor, blocks: tuple | None = None):
+        """Forward model f (hindsight_model), by hand: rows [a | mu] in one pass; f's own
+        gradients from the fit rows only (mean over the pairs of ||f(a) - s||^2), the distal
+        teacher's gradient hindsight_model * d (sum over blocks of the block's mean of
+        ||f(mu) - s_mu||^2) / d mu from the mu rows only (f frozen for it). blocks: the row
+        counts of mu's blocks (default: one block, the pairs' mu). Returns (that gradient wrt
+        mu, f's [weights + biases] gradients, the fit)."""
         ws = self._model_wd
         nb = a.shape[0]
         hs = []
-        res = _mlp(torch.cat([a, mu], 0), ws, self._model_bd, hs).sub_(torch.cat([s, s], 0))
+        res = _mlp(torch.cat([a, mu], 0), ws, self._model_bd, hs).sub_(torch.cat([s, s_mu], 0))
         fit = res[:nb].square().sum(1).mean()
-        dout = torch.cat([res[:nb] * (2.0 / nb),
-                          res[nb:] * (2.0 * self.config.hindsight_model / nb)], 0)
+        d_distal = res[nb:] * (2.0 * self.config.hindsight_model)
+        r0 = 0
+        for k in blocks or (mu.shape[0],):
+            d_distal[r0:r0 + k] /= k
+            r0 += k
+        dout = torch.cat([res[:nb] * (2.0 / nb), d_distal], 0)
         gw, gb, d_in = _mlp_grads(hs, ws, dout, rows=nb, input_grad=True)
         return d_in[nb:], gw + gb, fit
 

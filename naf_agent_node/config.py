@@ -66,6 +66,8 @@ class AgentConfig:
                                      # pairs, and mu is pulled to minimise ||f(mu(s)) - s||^2
                                      # (a position error: blind to redundant directions)
     hidden_model: list[int] = field(default_factory=lambda: [128, 128])   # f's hidden layers
+    hindsight_model_batch: bool = False   # the distal term also on the TD batch's observations
+                                          # (the targets played, not only positions reached)
     hindsight_bc_loss: str = 'mse'   # 'mse': ||mu - a||^2 | 'bce': cross-entropy of the logistic
                                      # output with a as a soft label (no vanishing gradient
                                      # where mu saturates at 0 or 1); same minimiser E[a | s]

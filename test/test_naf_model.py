@@ -161,14 +161,14 @@ def test_config_file_errors(tmp_path):
                                 dict(loss='huber', huber_delta=0.3), dict(l_preact_clip=0.05), dict(l_scale=7.0, l_diag='exp'),
                                 dict(hidden_mu=[8, 16], hidden_v=[16, 8], hidden_l=[12, 20])])
 @pytest.mark.parametrize('n', [1, 6])
-@pytest.mark.parametrize('with_bc', [False, 'mse', 'bce', 'model', 'bce+model'])
+@pytest.mark.parametrize('with_bc', [False, 'mse', 'bce', 'model', 'bce+model', 'model+batch'])
 def test_manual_gradients_match_autograd(kw, n, with_bc):
     # with_bc: + the pair terms on 24 extra (s | a) pairs: hindsight_bc * (mean
     # ||mu(s) - a||^2 | cross-entropy), and/or the forward model's fit + distal teacher
     bc_kw = dict(hindsight_bc=0.0 if with_bc == 'model' else 0.7,
                  hindsight_bc_loss='bce' if with_bc and 'bce' in with_bc else 'mse',
                  hindsight_model=1.3 if with_bc and 'model' in with_bc else 0.0,
-                 hidden_model=[8, 16])
+                 hindsight_model_batch=with_bc == 'model+batch', hidden_model=[8, 16])
     ag = NAFAgent(3, n, AgentConfig(**kw, hindsight=True, **bc_kw), seed=2)
     g = torch.Generator().manual_seed(0)
     s = torch.rand(32, 3, generator=g) * 0.2 - 0.1
@@ -181,7 +181,7 @@ def test_manual_gradients_match_autograd(kw, n, with_bc):
         loss = torch.nn.functional.mse_loss(q, y)
     else:
         loss = torch.nn.functional.huber_loss(q, y, delta=ag.config.huber_delta)
-    total = loss + ag._pair_loss(bc) if with_bc else loss
+    total = loss + ag._pair_loss(bc, s) if with_bc else loss
     for p in ag.net.parameters():
         p.grad = None
     total.backward()
