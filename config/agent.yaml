@@ -68,8 +68,9 @@ replay:                     # dual buffer: episode buffer -> back buffer at epis
                             # this term dominates mu's gradient (docs/RESULTS.md 2d); the
                             # NAF-only figures are one --set away (hindsight_model=0)
   hidden_model: [128, 128]  # f's hidden ReLU layers
-  hindsight_model_batch: false  # true: the distal term also on the TD batch's observations
-                            # (the targets played, not only the positions reached)
+  hindsight_model_batch: true   # the distal term also on the TD batch's observations (the
+                            # targets played, not only the positions reached): screens 0.87 /
+                            # 0.26 mm against 1.11 / 0.59 on point3d_8 / point2d_24
   buffer_capacity: 50000
   episode_buffer_capacity: 5000
 target:

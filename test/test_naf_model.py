@@ -111,6 +111,7 @@ def test_default_yaml_loads_and_matches_paper():
     # session 5: mu also trained through a learned forward model (docs/RESULTS.md 2d); the
     # dataclass (paper) default has no model
     assert cfg.hindsight_model == 1000.0 and cfg.hidden_model == [128, 128]
+    assert cfg.hindsight_model_batch and not AgentConfig().hindsight_model_batch
     assert AgentConfig().hindsight_model == 0.0
     assert cfg.mu_slope == 0.1 and cfg.target_update == 'episode'
 
