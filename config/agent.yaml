@@ -4,12 +4,14 @@
 # 4 'future' copies per step), a linear lr decay, a regression of mu onto (achieved position,
 # excitation) pairs (hindsight_bc), a 128-wide mu, the OU sigma annealed to 0.02 over 50k
 # steps (paper: to 0.05 over the run), and mu trained through a forward model learned from
-# the same pairs (hindsight_model, session 5). The d_thres curriculum is available but
+# the same pairs (hindsight_model, on the pairs and the replay batch's targets, session 5).
+# The d_thres curriculum is available but
 # off (no consistent gain once hindsight was on). The paper's reference configuration is
 #   --set obs_normalize=false --set hindsight=false --set lr_end=0 --set hindsight_bc=0
 #   --set hindsight_model=0 --set 'hidden_mu=[32,32]' --set ou_sigma_end=0.05
 #   --set ou_anneal_steps=100000
-# The session-4 config (mu learned from Q and the regression only) is --set hindsight_model=0.
+# The session-4 config (mu learned from Q and the regression only) is --set hindsight_model=0
+# (hindsight_model_batch then does nothing).
 # The session-3 config (faster, less precise) is
 #   --set hindsight_model=0 --set hindsight_bc=0 --set 'hidden_mu=[32,32]'
 #   --set ou_sigma_end=0.05 --set ou_anneal_steps=100000
