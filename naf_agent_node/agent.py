@@ -95,10 +95,9 @@ class NAFNet(torch.nn.Module):
         self.obs_dim, self.act_dim = obs_dim, n
         self.l_input_action = cfg.l_input == 'as'
         vl_in = obs_dim + (n if self.l_input_action else 0)
-        self.hidden_mu = list(cfg.hidden_mu)
         self.hidden_vl = list(zip(cfg.hidden_v, cfg.hidden_l))
         # mu: s -> hidden_mu -> n
-        self.mu_weights, self.mu_biases = _dense_layers([obs_dim] + self.hidden_mu + [n])
+        self.mu_weights, self.mu_biases = _dense_layers([obs_dim] + list(cfg.hidden_mu) + [n])
         self.vl_weights, self.vl_biases = torch.nn.ParameterList(), torch.nn.ParameterList()
         # V | L, block-diagonal: V sees s only; L sees s (and a with l_input='as')
         masks = []
@@ -764,15 +763,14 @@ class NAFAgent:
         if c.hindsight_model > 0:
             net = self.net
             fit = _mlp(a, net.model_weights, net.model_biases)
-            frozen = _mlp(torch.sigmoid(z), [w.detach() for w in net.model_weights],
-                          [b.detach() for b in net.model_biases])
-            total = total + (fit - s).square().sum(1).mean() + \
-                c.hindsight_model * (frozen - s).square().sum(1).mean()
+            frozen = ([w.detach() for w in net.model_weights],
+                      [b.detach() for b in net.model_biases])
+            total = total + (fit - s).square().sum(1).mean()
+            blocks = [(s, torch.sigmoid(z))]
             if c.hindsight_model_batch:
-                mu_b = torch.sigmoid(self.net.mu_forward(s_batch) * c.mu_slope)
-                frozen_b = _mlp(mu_b, [w.detach() for w in net.model_weights],
-                                [b.detach() for b in net.model_biases])
-                total = total + c.hindsight_model * (frozen_b - s_batch).square().sum(1).mean()
+                blocks.append((s_batch, torch.sigmoid(net.mu_forward(s_batch) * c.mu_slope)))
+            for obs, mu in blocks:
+                total = total + c.hindsight_model * (_mlp(mu, *frozen) - obs).square().sum(1).mean()
         return total
 
     def _manual_grads(self, s: torch.Tensor, a: torch.Tensor, y: torch.Tensor,
@@ -795,8 +793,10 @@ class NAFAgent:
                       self._vl_wd, self._vl_bd, hv)
         # ---- head: Q = V - 1/2 ||L^T (a - mu)||^2
         mu_all = mu = torch.sigmoid(out_mu * c.mu_slope)
+        # d mu / d (mu's pre-activation) = m mu (1 - mu), for every mu row (batch and pairs)
+        dmu_dz_all = dmu_dz = torch.addcmul(mu_all, mu_all, mu_all, value=-1.0).mul_(c.mu_slope)
         if bc is not None:   # the pair rows' mu is used below; the head sees the batch only
-            mu = mu_all[:bsz]
+            mu, dmu_dz = mu_all[:bsz], dmu_dz_all[:bsz]
         v = out_vl[:, 0]
         raw = out_vl[:, 1:]
         if c.l_preact_clip > 0:
@@ -842,7 +842,7 @@ class NAFAgent:
         else:
             d_dl = dyv * diag
         d_dpre = (dyv * dl).mul_(ddiag).neg_()
-        d_mu_pre = (d_dl * torch.addcmul(mu, mu, mu, value=-1.0)).mul_(c.mu_slope)
+        d_mu_pre = d_dl * dmu_dz
         dv = dq.unsqueeze(1)
         if c.v_output_relu:
             dv = dv * (v > 0).unsqueeze(1)
@@ -858,25 +858,22 @@ class NAFAgent:
             mu_bc = mu_all[bsz:]
             nb = mu_bc.shape[0]
             s_bc, a_bc = bc[:, :self.obs_dim], bc[:, self.obs_dim:]
-            dmu_dz = torch.addcmul(mu_bc, mu_bc, mu_bc, value=-1.0).mul_(c.mu_slope)
+            dmu_dz_bc = dmu_dz_all[bsz:]
             d_bc = None
             if c.hindsight_bc > 0:
                 d_bc = mu_bc - a_bc
                 if c.hindsight_bc_loss == 'bce':      # d/dz of the cross-entropy: m (mu - a)
                     d_bc.mul_(c.hindsight_bc * c.mu_slope / nb)
                 else:                                 # 2 m mu (1 - mu) (mu - a)
-                    d_bc.mul_(dmu_dz).mul_(2.0 * c.hindsight_bc / nb)
+                    d_bc.mul_(dmu_dz_bc).mul_(2.0 * c.hindsight_bc / nb)
             if c.hindsight_model > 0:
-                if c.hindsight_model_batch:   # the distal term on the TD batch's s as well
-                    d_mu, model_grads, model_fit = self._model_grads(
-                        a_bc, s_bc, torch.cat([mu_bc, mu], 0), torch.cat([s_bc, s], 0),
-                        blocks=(nb, bsz))
-                    d_mu_pre = d_mu_pre.add_(d_mu[nb:].mul_(
-                        torch.addcmul(mu, mu, mu, value=-1.0).mul_(c.mu_slope)))
-                    d_mu_model = d_mu[:nb]
-                else:
-                    d_mu_model, model_grads, model_fit = self._model_grads(a_bc, s_bc, mu_bc, s_bc)
-                d_mu_model.mul_(dmu_dz)
+                # the distal term on the pairs' mu (and, hindsight_model_batch, the batch's)
+                batch = c.hindsight_model_batch
+                d_mu, model_grads, model_fit = self._model_grads(
+                    a_bc, s_bc, [mu_bc, mu] if batch else [mu_bc], [s_bc, s] if batch else [s_bc])
+                if batch:
+                    d_mu_pre.add_(d_mu[nb:].mul_(dmu_dz))
+                d_mu_model = d_mu[:nb].mul_(dmu_dz_bc)
                 d_bc = d_mu_model if d_bc is None else d_bc.add_(d_mu_model)
             dout_mu = torch.cat([d_mu_pre, d_bc], 0)
         # ---- MLP backward, in net.parameters() order: mu's weights, biases, vl's weights,
@@ -885,26 +882,25 @@ class NAFAgent:
         gw_vl, gb_vl, _ = _mlp_grads(hv, self._vl_wd, dout_vl)
         return gw_mu + gb_mu + gw_vl + gb_vl + model_grads, loss, q, model_fit
 
-    def _model_grads(self, a: torch.Tensor, s: torch.Tensor, mu: torch.Tensor,
-                     s_mu: torch.Tensor, blocks: tuple | None = None):
-        """Forward model f (hindsight_model), by hand: rows [a | mu] in one pass; f's own
+    def _model_grads(self, a: torch.Tensor, s: torch.Tensor, mus: list, targets: list):
+        """Forward model f (hindsight_model), by hand: rows [a | *mus] in one pass; f's own
         gradients from the fit rows only (mean over the pairs of ||f(a) - s||^2), the distal
-        teacher's gradient hindsight_model * d (sum over blocks of the block's mean of
-        ||f(mu) - s_mu||^2) / d mu from the mu rows only (f frozen for it). blocks: the row
-        counts of mu's blocks (default: one block, the pairs' mu). Returns (that gradient wrt
-        mu, f's [weights + biases] gradients, the fit)."""
+        teacher's gradient hindsight_model * d (sum over the blocks mus[k] of the block's mean
+        of ||f(mus[k]) - targets[k]||^2) / d mu from the mu rows only (f frozen for it).
+        Returns (that gradient wrt the mu rows, stacked, f's [weights + biases] gradients,
+        the fit)."""
         ws = self._model_wd
         nb = a.shape[0]
         hs = []
-        res = _mlp(torch.cat([a, mu], 0), ws, self._model_bd, hs).sub_(torch.cat([s, s_mu], 0))
+        res = _mlp(torch.cat([a, *mus], 0), ws, self._model_bd, hs).sub_(torch.cat([s, *targets], 0))
         fit = res[:nb].square().sum(1).mean()
-        d_distal = res[nb:] * (2.0 * self.config.hindsight_model)
-        r0 = 0
-        for k in blocks or (mu.shape[0],):
-            d_distal[r0:r0 + k] /= k
+        scale = [res[:nb] * (2.0 / nb)]
+        r0 = nb
+        for m in mus:
+            k = m.shape[0]
+            scale.append(res[r0:r0 + k] * (2.0 * self.config.hindsight_model / k))
             r0 += k
-        dout = torch.cat([res[:nb] * (2.0 / nb), d_distal], 0)
-        gw, gb, d_in = _mlp_grads(hs, ws, dout, rows=nb, input_grad=True)
+        gw, gb, d_in = _mlp_grads(hs, ws, torch.cat(scale, 0), rows=nb, input_grad=True)
         return d_in[nb:], gw + gb, fit
 
     def _apply(self, total: torch.Tensor, q: torch.Tensor, loss: torch.Tensor | None = None
