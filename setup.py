@@ -9,6 +9,8 @@ setup(
     name=PACKAGE,
     version='0.1.0',
     packages=['muscle_sim_node', 'naf_agent_node', 'muscle_naf'],
+    # the C++ update kernel's source, compiled at first use (naf_agent_node/kernel.py)
+    package_data={'naf_agent_node': ['csrc/*.cpp']},
     data_files=[
         # The ament index marker is how ros2 run / get_package_prefix find the package.
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),

@@ -50,7 +50,10 @@ learning:
                             # w_avg <- b_t w_avg + (1 - b_t) w per update, b_t = min(b, t/(t+5)):
                             # about the last 20 % of the updates, at most 1/(1-b) of them
                             # (0.99995: 20k). Exploration keeps the online mu. 0 = off
-  backward: manual          # manual (hand-written gradients, ~2x faster) | autograd (reference)
+  backward: cpp             # cpp: the hand-written gradients + Adam in C++ (ATen), GIL released;
+                            # built on first use (~20 s, tools/setup.sh does it), falls back to
+                            # manual with a warning where it cannot be built | manual: the same
+                            # in Python (~1.6x slower update) | autograd (reference, ~2x slower)
 replay:                     # dual buffer: episode buffer -> back buffer at episode end
   hindsight: true           # store each step twice: as played, and relabelled with the point
                             # mass's end position as the target (a success: reward omega,
@@ -97,6 +100,9 @@ curriculum:                 # d_thres curriculum (paper's discussion): the env a
 run:
   checkpoint_interval: 10000
   checkpoint_buffer: true   # store the back buffer in checkpoints (exact resume)
+  pipeline: true            # in-process trainer: start each update before the env step; with
+                            # backward cpp it runs on the other core meanwhile. Same results
+                            # (test_naf_kernel.py); the ROS node updates in its own callbacks
   num_threads: 1
   flush_denormal: true      # the thread that runs updates computes with denormal floats
                             # (|x| < 1.2e-38) flushed to zero (torch.set_flush_denormal). Why:

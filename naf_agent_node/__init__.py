@@ -6,7 +6,9 @@ Core, no ROS imports:
   - agent.py      NAFAgent(obs_dim, act_dim, config, seed, action_low, action_high,
                   obs_low, obs_high) or NAFAgent.for_env(env, config, seed):
                   act / observe / observe_relabelled / end_episode / discard_episode /
-                  update / save / load / load_state; NonFiniteError, CheckpointError
+                  update / update_begin + update_end / save / load / load_state;
+                  NonFiniteError, CheckpointError
+  - kernel.py     the C++ update kernel of backward: cpp (csrc/naf_update.cpp): build, bind
   - hindsight.py  FutureRelabeller: hindsight 'future' copies at an episode's end
   - evaluation.py summarize_final_distances, run_episodes, evaluate_agent, out_of_domain_test
   - envutil.py    gym env creation, the d_thres curriculum hook (get/set_success_threshold)

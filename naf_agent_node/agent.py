@@ -359,6 +359,7 @@ class NAFAgent:
         self._found_inf = torch.zeros(1)
         self._one = torch.ones(1)
         self._ftz_thread = None
+        self._pending = None       # update_begin()'s update, until update_end()
 
         self._rows, self._cols, self._scatter = _tril_helpers(n)
         self._rows_onehot = torch.zeros(len(self._rows), n)
@@ -386,6 +387,7 @@ class NAFAgent:
         self.updates = 0
         self.curriculum = ThresholdCurriculum(cfg)
         self._refresh_views()
+        self._bind_kernel()
 
     @classmethod
     def for_env(cls, env, config: AgentConfig | None = None, seed: int = 0) -> 'NAFAgent':
@@ -474,14 +476,32 @@ class NAFAgent:
         the target's V block, for the TD targets."""
         self._mu_views = self._mu_views_of(self.net)
         self._greedy_views = self._mu_views_of(self.avg) if self.avg is not None else self._mu_views
-        # V block of the TARGET net's vl (rows: s only, also with l_input='as')
+        tw, tb = self._target_v_block()
+        self._tv_views = [(w.numpy(), b.numpy()) for w, b in zip(tw, tb)]
+
+    def _target_v_block(self) -> tuple[list, list]:
+        """Views (shared memory) of the V block of the TARGET net's vl: per layer the weight
+        rows of s (also with l_input='as') and V's columns, and V's biases."""
         hv = [w[0] for w in self.target.hidden_vl] + [1]
-        tv = []
+        ws, bs = [], []
         for i, (w, b) in enumerate(zip(self.target.vl_weights, self.target.vl_biases)):
-            wn, bn = w.detach().numpy(), b.detach().numpy()
             rows = self.obs_dim if i == 0 else hv[i - 1]
-            tv.append((wn[:rows, :hv[i]], bn[:hv[i]]))
-        self._tv_views = tv
+            ws.append(w.detach()[:rows, :hv[i]])
+            bs.append(b.detach()[:hv[i]])
+        return ws, bs
+
+    def _bind_kernel(self):
+        """backward='cpp': the C++ update kernel on this agent's live tensors (rebound after
+        a checkpoint load). Falls back to 'manual' with a warning where it cannot be built."""
+        self._kernel = None
+        if self.config.backward != 'cpp':
+            return
+        from . import kernel
+        self._kernel = kernel.bind(self)
+        if self._kernel is None:
+            warnings.warn(f"backward='cpp': the C++ update kernel is not available "
+                          f"({kernel.failure()}); using backward='manual' (same maths, about "
+                          f"twice the update time)", RuntimeWarning, stacklevel=3)
 
     def _stream(self, stream: int) -> _Stream:
         s = self.streams.get(stream)
@@ -540,6 +560,7 @@ class NAFAgent:
         return self.action_low + self._scale / (1.0 + np.exp(-self.config.mu_slope * z))
 
     def act(self, obs, explore: bool, stream: int = 0) -> np.ndarray:
+        self._no_update_in_flight('act')
         if np.shape(obs)[-1:] != (self.obs_dim,):
             raise ValueError(f'obs of shape {np.shape(obs)}, expected ({self.obs_dim},)')
         a = self.mu(obs, averaged=not explore)
@@ -612,6 +633,7 @@ class NAFAgent:
                                                      self.buffer_size, rows)
 
     def end_episode(self, stream: int = 0, success: bool | None = None):
+        self._no_update_in_flight('end_episode')
         st = self._stream(stream)
         if st.length:
             self._push(st.buf[:st.length])
@@ -695,9 +717,9 @@ class NAFAgent:
                 L[:, rows, cols] = off
         return L
 
-    def ready(self) -> bool:
+    def ready(self, steps_ahead: int = 0) -> bool:
         c = self.config
-        return self.total_steps >= c.warmup_steps and self.buffer_size >= c.batch_size
+        return self.total_steps + steps_ahead >= c.warmup_steps and self.buffer_size >= c.batch_size
 
     def target_v(self, s2: np.ndarray) -> np.ndarray:
         """V'(s') in numpy on views of the target net's V block (no torch dispatch)."""
@@ -715,24 +737,22 @@ class NAFAgent:
 
     def update(self) -> dict | None:
         """One gradient step on a batch from the back buffer; None while warming up."""
+        self._no_update_in_flight('update')
         if not self.ready():
             return None
+        self._thread_setup()
         c = self.config
-        if c.flush_denormal and self._ftz_thread != threading.get_ident():
-            # the CPU mode is per thread: set it in whichever thread updates (the node's
-            # executor thread, a trainer's); see config/agent.yaml flush_denormal
-            torch.set_flush_denormal(True)
-            self._ftz_thread = threading.get_ident()
         d, n = self.obs_dim, self.act_dim
-        idx = self._srng.integers(0, self.buffer_size, c.batch_size)
+        idx, bc_idx = self._sample_indices()
+        if self._kernel is not None:    # the whole update in C++ (GIL released)
+            return self._kernel_result(self._kernel.update(*self._kernel_args(idx, bc_idx)),
+                                       bc_idx is not None)
         b = self._buf_np[idx]
         y = b[:, d + n] + np.float32(c.gamma) * b[:, d + n + 1] * self.target_v(b[:, d + n + 2:])
         bt = torch.from_numpy(b)
         yt = torch.from_numpy(y)
-        bc = None
-        if self._pairs_on and self.bc_size >= c.batch_size:
-            bc = torch.from_numpy(self._bc_np[self._srng.integers(0, self.bc_size, c.batch_size)])
-        if c.backward == 'manual':
+        bc = None if bc_idx is None else torch.from_numpy(self._bc_np[bc_idx])
+        if c.backward != 'autograd':    # 'manual', or 'cpp' fallen back to it
             grads, loss, q, model_fit = self._manual_grads(bt[:, :d], bt[:, d:d + n], yt, bc)
             return self._apply_grads(grads, loss, q, model_fit)
         q, _, _, _ = self.q_terms(bt[:, :d], bt[:, d:d + n])
@@ -742,6 +762,80 @@ class NAFAgent:
             loss = torch.nn.functional.huber_loss(q, yt, delta=c.huber_delta)
         total = loss if bc is None else loss + self._pair_loss(bc, bt[:, :d])
         return self._apply(total, q, loss)
+
+    def update_begin(self, steps_ahead: int = 0) -> bool:
+        """Start update() and return before it is done, so that the caller can step the
+        simulator meanwhile; update_end() returns its result. With the C++ kernel the update
+        runs on the kernel's own native thread (it needs no GIL: the caller's Python runs on,
+        on the other core); without it, it runs here and now and update_end() only hands
+        its result over. False: not ready (warm-up), nothing started.
+
+        Same results as update(): the update reads the back buffer, the pairs and the
+        networks, which only update_end(), end_episode() and act() touch (each refuses to run
+        while an update is in flight, as do save and load). steps_ahead counts env steps
+        taken but not yet observed: a trainer that starts the update before observing the step
+        it is taking passes 1, and the warm-up then ends where update() after observe() would
+        end it."""
+        self._no_update_in_flight('update_begin')
+        if not self.ready(steps_ahead):
+            return False
+        if self._kernel is None:
+            self._pending = ('done', self.update())
+            return True
+        idx, bc_idx = self._sample_indices()
+        self._kernel.start(*self._kernel_args(idx, bc_idx))
+        self._pending = ('kernel', bc_idx is not None)
+        return True
+
+    def update_end(self) -> dict | None:
+        """Wait for the update update_begin() started; its stats (None if none was started)."""
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return None
+        kind, value = pending
+        if kind == 'done':
+            return value
+        return self._kernel_result(self._kernel.wait(), value)
+
+    def _no_update_in_flight(self, what: str):
+        if self._pending is not None:
+            raise RuntimeError(f'{what}() while an update is in flight: call update_end() first')
+
+    def _thread_setup(self):
+        """Per-thread CPU state, set in whichever thread updates (the node's executor thread,
+        a trainer's). The denormal mode is per thread (config/agent.yaml flush_denormal), and
+        so is OpenMP's thread count: a new thread would run every matmul on as many threads
+        as cores, ~2x slower at these sizes. (The C++ kernel's own thread sets both itself.)"""
+        if self._ftz_thread != threading.get_ident():
+            torch.set_num_threads(self.config.num_threads)
+            if self.config.flush_denormal:
+                torch.set_flush_denormal(True)
+            self._ftz_thread = threading.get_ident()
+
+    def _sample_indices(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """The batch's replay rows, and its pair rows (None: no pairs, or too few yet)."""
+        c = self.config
+        idx = self._srng.integers(0, self.buffer_size, c.batch_size)
+        bc_idx = None
+        if self._pairs_on and self.bc_size >= c.batch_size:
+            bc_idx = self._srng.integers(0, self.bc_size, c.batch_size)
+        return idx, bc_idx
+
+    def _kernel_args(self, idx, bc_idx) -> tuple:
+        # the policy average's rate is the one after this update (as in _apply_grads)
+        return (torch.from_numpy(idx), None if bc_idx is None else torch.from_numpy(bc_idx),
+                self.current_lr(), self.average_rate(self.updates + 1))
+
+    def _kernel_result(self, stats: list, had_pairs: bool) -> dict:
+        loss, q, nonfinite, grad_norm, model_fit, _ = stats
+        self._check_finite(loss, q, nonfinite)
+        out = {'loss': loss, 'q': q}
+        if self.config.hindsight_model > 0 and had_pairs:
+            out['model_loss'] = model_fit
+        if self.config.grad_clip > 0:
+            out['grad_norm'] = grad_norm
+        self._count_update()
+        return out
 
     def _pair_loss(self, bc: torch.Tensor, s_batch: torch.Tensor | None = None) -> torch.Tensor:
         """The terms on (s | a) pairs, both normalised (autograd reference of the manual
@@ -932,12 +1026,7 @@ class NAFAgent:
         if model_fit is not None:
             vals.append(model_fit.detach())
         stats = torch.stack(vals).tolist()     # the update's one host read
-        if stats[2] != 0 or not (math.isfinite(stats[0]) and math.isfinite(stats[1])):
-            for p in params:
-                p.grad = None
-            raise NonFiniteError(f'non-finite update at step {self.total_steps} '
-                                 f'(update {self.updates}): loss={stats[0]}, mean q={stats[1]}, '
-                                 f'non-finite gradients={bool(stats[2])}; weights left unchanged')
+        self._check_finite(stats[0], stats[1], stats[2])
         out = {'loss': stats[0], 'q': stats[1]}
         if model_fit is not None:
             out['model_loss'] = stats[-1]
@@ -950,20 +1039,34 @@ class NAFAgent:
                            amsgrad=False, lr=self.current_lr(), beta1=self._betas[0], beta2=self._betas[1],
                            weight_decay=0.0, eps=c.adam_eps, maximize=False,
                            grad_scale=None, found_inf=None)
-        self.updates += 1
-        if self._avg_params:
+        if self._avg_params:   # the rate after this update
             with torch.no_grad():
-                torch._foreach_lerp_(self._avg_params, params, 1.0 - self.average_rate())
-        if c.target_update == 'steps':
-            if self.updates % c.target_update_interval == 0:
-                self.hard_update_target()
-        elif c.target_update == 'soft':
+                torch._foreach_lerp_(self._avg_params, params,
+                                     1.0 - self.average_rate(self.updates + 1))
+        if c.target_update == 'soft':
             with torch.no_grad():
                 torch._foreach_lerp_(list(self.target.parameters()), params, c.tau)
+        self._count_update()
         return out
+
+    def _check_finite(self, loss: float, q: float, nonfinite: float):
+        """The non-finite guard on the update's host read (before anything is applied)."""
+        if nonfinite != 0 or not (math.isfinite(loss) and math.isfinite(q)):
+            for p in self._params:
+                p.grad = None
+            raise NonFiniteError(f'non-finite update at step {self.total_steps} '
+                                 f'(update {self.updates}): loss={loss}, mean q={q}, '
+                                 f'non-finite gradients={bool(nonfinite)}; weights left unchanged')
+
+    def _count_update(self):
+        self.updates += 1
+        c = self.config
+        if c.target_update == 'steps' and self.updates % c.target_update_interval == 0:
+            self.hard_update_target()
 
     # -------------------------------------------------------------- checkpoints
     def state_dict(self, include_buffer: bool | None = None) -> dict:
+        self._no_update_in_flight('state_dict')
         inc = self.config.checkpoint_buffer if include_buffer is None else include_buffer
         stream_ids = sorted(self.streams)
         noise = torch.tensor(np.stack([self.streams[i].noise for i in stream_ids])) \
@@ -1100,6 +1203,7 @@ class NAFAgent:
         return st
 
     def _load_state_dict(self, st: dict, path):
+        self._no_update_in_flight('load')
         if (int(st['obs_dim']), int(st['act_dim'])) != (self.obs_dim, self.act_dim):
             raise CheckpointError(f'{path}: checkpoint is for obs_dim={st["obs_dim"]}, '
                                   f'act_dim={st["act_dim"]}; this agent has obs_dim={self.obs_dim}, '
@@ -1182,6 +1286,7 @@ class NAFAgent:
                                   ) from None
         self._bind_optim_state()
         self._refresh_views()
+        self._bind_kernel()
 
 
 __all__ = ['NAFAgent', 'NonFiniteError', 'CheckpointError', 'NAFNet', 'AgentConfig',

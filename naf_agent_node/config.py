@@ -71,7 +71,9 @@ class AgentConfig:
     hindsight_bc_loss: str = 'mse'   # 'mse': ||mu - a||^2 | 'bce': cross-entropy of the logistic
                                      # output with a as a soft label (no vanishing gradient
                                      # where mu saturates at 0 or 1); same minimiser E[a | s]
-    backward: str = 'manual'         # 'manual' (hand-written gradients, fast) or 'autograd'
+    backward: str = 'manual'         # 'manual' (hand-written gradients, fast), 'cpp' (the same
+                                     # in C++, GIL released; built on first use, falls back to
+                                     # 'manual' with a warning) or 'autograd' (reference)
     hindsight: bool = False          # also store each step relabelled with the achieved position
                                      # as the target (needs an env relabel(info) hook)
     hindsight_future: int = 0        # and k more copies per step, relabelled with positions P
@@ -100,6 +102,9 @@ class AgentConfig:
     # --- bookkeeping ---
     checkpoint_interval: int = 10000            # env steps between periodic checkpoints
     checkpoint_buffer: bool = True              # store the back buffer in checkpoints
+    pipeline: bool = False           # in-process trainer: start each update before the env step
+                                     # (update_begin/end; same results, runs on the other core
+                                     # with backward='cpp')
     num_threads: int = 1                        # torch.set_num_threads
     flush_denormal: bool = True                 # flush-to-zero CPU mode in the updating thread
     log_interval: int = 250                     # env steps between progress-bar refreshes
@@ -138,7 +143,8 @@ class AgentConfig:
         need(self.loss in ('mse', 'huber'), 'loss', "must be 'mse' or 'huber'")
         need(self.huber_delta > 0, 'huber_delta', 'must be > 0')
         need(self.grad_clip >= 0, 'grad_clip', 'must be >= 0 (0 = off)')
-        need(self.backward in ('manual', 'autograd'), 'backward', "must be 'manual' or 'autograd'")
+        need(self.backward in ('manual', 'cpp', 'autograd'), 'backward',
+             "must be 'manual', 'cpp' or 'autograd'")
         need(self.updates_per_step >= 0, 'updates_per_step', 'must be >= 0')
         need(self.hindsight_future >= 0, 'hindsight_future', 'must be >= 0')
         need(self.hindsight_bc >= 0, 'hindsight_bc', 'must be >= 0 (0 = off)')

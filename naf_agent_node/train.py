@@ -103,6 +103,11 @@ class Trainer:
         last_bar = agent.total_steps
         act, observe, update, step = agent.act, agent.observe, agent.update, env.step
         ups = cfg.updates_per_step
+        # pipeline: the step's (first) update starts before the env step and runs on the C++
+        # kernel's thread meanwhile; same results as act, step, observe, update (see
+        # NAFAgent.update_begin)
+        pipeline = cfg.pipeline and ups >= 1
+        begin, end = agent.update_begin, agent.update_end
         relabel = getattr(env.unwrapped, 'relabel', None) if cfg.hindsight else None
         if cfg.hindsight and not callable(relabel):
             raise ConfigError('hindsight=true needs an env with a relabel(info) method '
@@ -117,6 +122,7 @@ class Trainer:
         try:
             while agent.total_steps < total_steps:
                 a = act(obs, True)
+                started = pipeline and begin(steps_ahead=1)
                 obs2, r, term, trunc, info = step(a)
                 observe(obs, a, r, obs2, term)
                 if relabel is not None:
@@ -125,8 +131,8 @@ class Trainer:
                     agent.observe_achieved(h_obs, a)
                     future.add(a, p_prev, info['point_mass'], info['step'])
                     p_prev = info['point_mass']
-                for _ in range(ups):
-                    st = update()
+                for k in range(ups):
+                    st = end() if started and k == 0 else update()
                     if st is not None:
                         losses += st['loss']
                         qs += st['q']
@@ -172,13 +178,16 @@ class Trainer:
                     bar.set_postfix(self.postfix(), refresh=False)
         except NonFiniteError as e:
             status = f'non-finite: {e}'
+            self._settle_update()
             self.checkpoint('checkpoint_nonfinite.pt')
             raise
         except KeyboardInterrupt:
             status = 'interrupted'
+            self._settle_update()
             self.checkpoint('checkpoint_interrupted.pt')
             raise
         finally:
+            self._settle_update()
             agent.discard_episode()
             if bar is not None:
                 bar.update(agent.total_steps - last_bar)
@@ -191,6 +200,16 @@ class Trainer:
         self.checkpoint('checkpoint_final.pt')
         return {'status': status, 'total_steps': agent.total_steps, 'episodes': agent.episodes,
                 'updates': agent.updates, 'wall_s': self.wall}
+
+    def _settle_update(self):
+        """An update still in flight when the loop is left (an env error, Ctrl-C): let it
+        finish, so that the checkpoint holds weights it has finished with. A non-finite one
+        left the weights unchanged; its error was already raised or is not the one to report."""
+        from .agent import NonFiniteError
+        try:
+            self.agent.update_end()
+        except NonFiniteError:
+            pass
 
     def postfix(self) -> dict:
         from .envutil import distance_unit

@@ -1,0 +1,213 @@
+"""The C++ update kernel (backward='cpp', naf_agent_node/csrc/naf_update.cpp): its gradients
+against autograd, its updates against the Python path, the pipelined trainer against the
+sequential one, the in-flight guards, the non-finite guard, checkpoints and the fallback.
+
+The kernel is built on first use (g++ is part of this machine kind; tools/setup.sh installs
+ninja and builds it). If it cannot be built these tests fail with the reason: the shipped
+config relies on it.
+"""
+import numpy as np
+import pytest
+import torch
+
+from naf_agent_node import kernel
+from naf_agent_node.agent import NAFAgent, NonFiniteError
+from naf_agent_node.config import AgentConfig, load_agent_config
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope='module', autouse=True)
+def built():
+    assert kernel.load() is not None, f'the C++ update kernel did not build: {kernel.failure()}'
+
+
+def _filled(n, d=3, rows=200, pairs=100, seed=2, low=0.0, high=1.0, **kw):
+    """A cpp agent whose replay and pair ring hold random rows (actions in [low, high])."""
+    ag = NAFAgent(d, n, AgentConfig(backward='cpp', hindsight=True, warmup_steps=0, **kw), seed=seed,
+                  action_low=low, action_high=high)
+    assert ag._kernel is not None
+    g = np.random.default_rng(0)
+    r = np.zeros((rows, ag._w), np.float32)
+    r[:, :d] = g.uniform(-1, 1, (rows, d))
+    r[:, d:d + n] = g.uniform(low, high, (rows, n))
+    r[:, d + n] = g.normal(size=rows) * 3
+    r[:, d + n + 1] = g.random(rows) > 0.1
+    r[:, d + n + 2:] = g.uniform(-1, 1, (rows, d))
+    ag._push(r)
+    if ag._pairs_on:
+        ag._push_bc(g.uniform(0, 1, (pairs, d + n)).astype(np.float32))
+    return ag
+
+
+def _pair_kw(with_bc):
+    return dict(hindsight_bc=0.0 if with_bc == 'model' else 0.7,
+                hindsight_bc_loss='bce' if with_bc and 'bce' in with_bc else 'mse',
+                hindsight_model=1.3 if with_bc and 'model' in with_bc else 0.0,
+                hindsight_model_batch=with_bc == 'model+batch', hidden_model=[8, 16])
+
+
+@pytest.mark.parametrize('kw', [dict(), dict(l_input='as', l_diag='exp'), dict(v_output_relu=True),
+                                dict(loss='huber', huber_delta=0.3), dict(l_preact_clip=0.05),
+                                dict(l_scale=7.0, l_diag='exp'),
+                                dict(hidden_mu=[8, 16], hidden_v=[16, 8], hidden_l=[12, 20])])
+@pytest.mark.parametrize('n', [1, 6])
+@pytest.mark.parametrize('with_bc', [False, 'mse', 'bce', 'model', 'bce+model', 'model+batch'])
+def test_kernel_gradients_match_autograd(kw, n, with_bc):
+    # non-unit action bounds on half the cases (the kernel rescales a as the Python path does)
+    low, high = (0.0, 1.0) if n == 1 else (-0.5, 2.0)
+    ag = _filled(n, low=low, high=high, **kw, **(_pair_kw(with_bc) if with_bc else {}))
+    d = ag.obs_dim
+    idx = np.arange(0, 64, 2)
+    bc_idx = np.arange(5, 29) if with_bc else None
+    grads, loss_k, q_k, fit_k = ag._kernel.gradients(
+        torch.from_numpy(idx), None if bc_idx is None else torch.from_numpy(bc_idx))
+    # the reference: autograd on the same rows, TD target from the target net (numpy)
+    b = ag._buf_np[idx]
+    y = torch.from_numpy(b[:, d + n] + np.float32(ag.config.gamma) * b[:, d + n + 1]
+                         * ag.target_v(b[:, d + n + 2:]))
+    s, a = torch.from_numpy(b[:, :d]), torch.from_numpy(b[:, d:d + n])
+    q, _, _, _ = ag.q_terms(s, a)
+    if ag.config.loss == 'mse':
+        loss = torch.nn.functional.mse_loss(q, y)
+    else:
+        loss = torch.nn.functional.huber_loss(q, y, delta=ag.config.huber_delta)
+    total = loss + ag._pair_loss(torch.from_numpy(ag._bc_np[bc_idx]), s) if with_bc else loss
+    for p in ag.net.parameters():
+        p.grad = None
+    total.backward()
+    assert torch.allclose(loss_k, loss.detach(), rtol=1e-5, atol=1e-6)
+    assert torch.allclose(q_k, q.detach(), rtol=1e-5, atol=1e-5)
+    assert (fit_k is not None) == bool(with_bc and 'model' in with_bc)
+    params = list(ag.net.parameters())
+    assert len(grads) == len(params)
+    for gk, p in zip(grads, params):
+        ref = torch.zeros_like(p) if p.grad is None else p.grad
+        assert gk.shape == p.shape
+        assert torch.allclose(gk, ref, rtol=1e-4, atol=1e-6), (gk - ref).abs().max()
+
+
+@pytest.mark.parametrize('extra', [dict(), dict(policy_average=0.9, grad_clip=0.5),
+                                   dict(target_update='soft', tau=0.05),
+                                   dict(target_update='steps', target_update_interval=7)])
+def test_kernel_updates_track_the_python_path(tmp_path, extra):
+    """The same agent stepped 40 times by the kernel and by backward='manual': same stats
+    and weights up to float rounding (different op order in a few places)."""
+    ref = _filled(6, low=-0.5, high=2.0, **_pair_kw('model+batch'), **extra)
+    ref.save(tmp_path / 'start.pt')
+    cfg = AgentConfig.from_json(ref.config.to_json())
+    ak = NAFAgent.load(tmp_path / 'start.pt', cfg)
+    am = NAFAgent.load(tmp_path / 'start.pt', AgentConfig(**{**cfg.__dict__, 'backward': 'manual'}))
+    assert ak._kernel is not None and am._kernel is None
+    for _ in range(40):
+        sk, sm = ak.update(), am.update()
+        assert sk.keys() == sm.keys()
+        for k in sk:
+            assert sk[k] == pytest.approx(sm[k], rel=1e-3, abs=1e-5), k
+    assert ak.updates == am.updates == 40
+    for net in ('net', 'target') + (('avg',) if extra.get('policy_average') else ()):
+        for pk, pm in zip(getattr(ak, net).parameters(), getattr(am, net).parameters()):
+            assert torch.allclose(pk, pm, atol=1e-4), (net, (pk - pm).abs().max())
+    assert float(ak._step) == float(am._step) == 40
+
+
+def _train(pipeline: bool, steps: int):
+    from naf_agent_node.envutil import make_env
+    from naf_agent_node.train import Trainer
+    env = make_env('point2d_6')
+    cfg = load_agent_config(None, [f'pipeline={str(pipeline).lower()}', 'backward=cpp',
+                                   'warmup_steps=100'])
+    ag = NAFAgent.for_env(env, cfg, seed=3)
+    tr = Trainer(ag, env, None, seed=3, progress=False, checkpoint_interval=0)
+    tr.run(steps)
+    env.close()
+    return ag, tr
+
+
+def test_pipelined_trainer_gives_the_same_run_as_the_sequential_one():
+    """pipeline starts each update before the env step (on the kernel's thread); the update
+    reads nothing that step changes, so the run is the same to the bit."""
+    ap, tp = _train(True, 700)
+    aseq, tseq = _train(False, 700)
+    assert ap.updates == aseq.updates > 300
+    assert ap.episodes == aseq.episodes > 2
+    for p, q in zip(list(ap.net.parameters()) + list(ap.target.parameters()),
+                    list(aseq.net.parameters()) + list(aseq.target.parameters())):
+        assert torch.equal(p, q)
+    assert [(r['return'], r['final_distance'], r['loss']) for r in tp.history] == \
+        [(r['return'], r['final_distance'], r['loss']) for r in tseq.history]
+
+
+def test_update_in_flight_guards():
+    ag = _filled(6)
+    assert ag.update_end() is None                       # nothing started
+    assert ag.update_begin()
+    for call in (lambda: ag.act(np.zeros(3), True), ag.end_episode, ag.update, ag.update_begin,
+                 ag.state_dict):
+        with pytest.raises(RuntimeError, match='in flight'):
+            call()
+    out = ag.update_end()
+    assert set(out) >= {'loss', 'q'} and ag.updates == 1
+    assert ag.update_end() is None
+    ag.act(np.zeros(3), True)
+    # not ready (warm-up): nothing starts; steps_ahead counts the step being taken
+    fresh = NAFAgent(3, 6, AgentConfig(backward='cpp', warmup_steps=10))
+    fresh._push(np.zeros((40, fresh._w), np.float32))
+    fresh.total_steps = 9
+    assert not fresh.update_begin()
+    assert fresh.update_begin(steps_ahead=1)
+    assert fresh.update_end() is not None
+
+
+def test_kernel_refuses_a_non_finite_update_and_leaves_the_weights_alone():
+    ag = _filled(6, **_pair_kw('model+batch'))
+    ag.update()
+    with torch.no_grad():
+        ag.net.vl_weights[0][0, 0] = float('nan')
+    before = [p.detach().clone() for p in ag.net.parameters()]
+    step = float(ag._step)
+    for run in (ag.update, lambda: (ag.update_begin(), ag.update_end())):
+        with pytest.raises(NonFiniteError, match='weights left unchanged'):
+            run()
+        assert ag._pending is None
+        for p, q in zip(ag.net.parameters(), before):
+            assert torch.equal(p.isnan(), q.isnan()) and torch.equal(p.nan_to_num(), q.nan_to_num())
+        assert float(ag._step) == step and ag.updates == 1
+
+
+def test_checkpoint_round_trip_rebinds_the_kernel(tmp_path):
+    ag = _filled(6, **_pair_kw('model+batch'))
+    for _ in range(5):
+        ag.update()
+    ag.save(tmp_path / 'c.pt')
+    back = NAFAgent.load(tmp_path / 'c.pt')
+    assert back._kernel is not None and back._kernel is not ag._kernel
+    # the loaded agent's kernel works on its own tensors: the next updates match exactly
+    for _ in range(3):
+        assert ag.update() == back.update()
+    for p, q in zip(ag.net.parameters(), back.net.parameters()):
+        assert torch.equal(p, q)
+
+
+def test_without_a_compiler_the_agent_falls_back_to_manual_with_a_warning(monkeypatch):
+    monkeypatch.setattr(kernel, 'load', lambda verbose=False: None)
+    monkeypatch.setattr(kernel, 'failure', lambda: 'RuntimeError: no c++ compiler (test)')
+    with pytest.warns(RuntimeWarning, match='no c.. compiler .test.*manual'):
+        ag = NAFAgent(3, 6, AgentConfig(backward='cpp', warmup_steps=0))
+    assert ag._kernel is None
+    ag._push(np.random.default_rng(0).uniform(-1, 1, (64, ag._w)).astype(np.float32))
+    assert ag.update_begin() and ag._pending[0] == 'done'
+    assert set(ag.update_end()) >= {'loss', 'q'} and ag.updates == 1
+
+
+def test_build_failure_is_reported_in_one_line(monkeypatch, tmp_path):
+    """A source that does not compile: load() returns None and failure() names the compiler's
+    error line (not a traceback)."""
+    bad = tmp_path / 'naf_update.cpp'
+    bad.write_text('#include <ATen/ATen.h>\nint f() { return undefined_thing; }\n')
+    monkeypatch.setattr(kernel, 'SOURCE', bad)
+    monkeypatch.setattr(kernel, '_module', None)
+    monkeypatch.setattr(kernel, '_failure', None)
+    assert kernel.load() is None
+    msg = kernel.failure()
+    assert 'undefined_thing' in msg and '\n' not in msg
