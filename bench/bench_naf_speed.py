@@ -10,11 +10,17 @@ Reports, per env:
                   torch.optim.Adam.step(), zero_grad(), autograd (the "before");
       autograd -- this package's fused block-diagonal net, numpy sampling/target, fused Adam
                   kernel called directly, autograd backward (backward=autograd);
-      manual   -- the same with hand-written gradients (backward=manual, the default);
+      manual   -- the same with hand-written gradients (backward=manual, AgentConfig's default);
+      cpp      -- the same maths in C++ (backward=cpp, naf_agent_node/csrc/naf_update.cpp);
   - full training loop: naf_agent_node.train.Trainer itself (act + env.step + observe +
     hindsight copies + update + curriculum) in steps/s, with the shipped config/agent.yaml
-    (or with --set overrides), then that agent's update alone (update_us_shipped).
-With --profile, the torch.profiler top ops of naive vs manual are printed ("before/after").
+    (or with --set overrides): train_steps_per_s as configured (shipped: backward=cpp with
+    pipeline=true, the update on the kernel's thread while the env steps), and
+    train_steps_per_s_sequential with pipeline=false; then that agent's update alone
+    (update_us_shipped). A pipelined loop runs on two cores, so its steps per CPU second
+    count both.
+With --profile, the torch.profiler top ops of naive, manual and cpp are printed
+("before/after"; the cpp kernel's ATen ops are recorded from its calling thread).
 """
 from __future__ import annotations
 
@@ -156,7 +162,7 @@ def main():
         naive = NaiveNAF(d, n)
         torch.set_flush_denormal(False)   # the textbook "before" (the agents' update sets it)
         r['update_us_naive'], r['update_cpu_us_naive'] = time_updates(naive.update)
-        for bw in ('autograd', 'manual'):
+        for bw in ('autograd', 'manual', 'cpp'):
             ag = _filled_agent(d, n, bw, lo, hi)
             r[f'update_us_{bw}'], r[f'update_cpu_us_{bw}'] = time_updates(ag.update)
             r[f'act_us_{bw}'], r[f'act_cpu_us_{bw}'] = time_updates(
@@ -165,6 +171,9 @@ def main():
         results['train_config'] = json.loads(ag.config.to_json())
         train_loop(env, ag, 300)     # warm-up (no updates yet)
         r['train_steps_per_s'], r['train_steps_per_cpu_s'] = train_loop(env, ag, args.steps)
+        seq = NAFAgent.for_env(env, load_agent_config(None, args.set + ['pipeline=false']), seed=0)
+        train_loop(env, seq, 300)
+        r['train_steps_per_s_sequential'], _ = train_loop(env, seq, args.steps)
         # the shipped config's own update (its μ width, hindsight_bc), on the loop's buffer
         r['update_us_shipped'], r['update_cpu_us_shipped'] = time_updates(ag.update)
         r['load_average'] = list(__import__('os').getloadavg())
@@ -177,6 +186,8 @@ def main():
             print(profile_table(naive.update))
             print(f'--- profile AFTER (manual), {eid} ---')
             print(profile_table(_filled_agent(d, n, 'manual', lo, hi).update))
+            print(f'--- profile AFTER (cpp), {eid} ---')
+            print(profile_table(_filled_agent(d, n, 'cpp', lo, hi).update))
         env.close()
     if args.out:
         out = pathlib.Path(args.out)

@@ -15,6 +15,9 @@
 # The session-3 config (faster, less precise) is
 #   --set hindsight_model=0 --set hindsight_bc=0 --set 'hidden_mu=[32,32]'
 #   --set ou_sigma_end=0.05 --set ou_anneal_steps=100000
+# Speed (session 6): the update runs in C++ (backward: cpp) and, in the in-process trainer,
+# on its own thread while the env steps (pipeline: true); --set backward=manual
+# --set pipeline=false is the same maths in Python, ~1.7x slower per step.
 # Read by `python -m naf_agent_node.train` and by the ROS agent node (naf_agent_node).
 # Sections are for reading only: they are flattened, so every key is unique across them.
 # Override from the command line: --set key=value (e.g. --set lr=0.001 --set hidden_mu=[64,64]).
@@ -24,7 +27,7 @@ network:
                             # converge). 128 wide: measured to help once hindsight_bc is on
                             # (docs/RESULTS.md 2c); costs speed (--set 'hidden_mu=[32,32]')
   hidden_v: [32, 32]        # V(s)
-  hidden_l: [32, 32]        # L(s); all three need the same number of layers (fused)
+  hidden_l: [32, 32]        # L(s); V and L need the same number of layers (fused)
   mu_slope: 0.1             # m of the reduced-slope logistic 1/(1+exp(-m x)) on mu's output
   l_input: s                # s (paper/NAF) | as (original code fed [a, s] to L)
   v_output_relu: false      # original code's ReLU on V's output (V >= 0; rewards reach -1)

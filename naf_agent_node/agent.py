@@ -560,7 +560,7 @@ class NAFAgent:
         return self.action_low + self._scale / (1.0 + np.exp(-self.config.mu_slope * z))
 
     def act(self, obs, explore: bool, stream: int = 0) -> np.ndarray:
-        self._no_update_in_flight('act')
+        self._settle()
         if np.shape(obs)[-1:] != (self.obs_dim,):
             raise ValueError(f'obs of shape {np.shape(obs)}, expected ({self.obs_dim},)')
         a = self.mu(obs, averaged=not explore)
@@ -600,6 +600,7 @@ class NAFAgent:
             return
         st = self._stream(stream)
         if st.bc_length == st.bc.shape[0]:      # as in _store
+            self._settle()
             st.bc_length -= _spill_half(st.bc, st.bc_length, self._push_bc)
         row = st.bc[st.bc_length]
         row[:self.obs_dim] = self.normalize_obs(achieved_obs)
@@ -614,6 +615,7 @@ class NAFAgent:
         if st.length == st.buf.shape[0]:
             # running episode longer than the episode buffer: spill its oldest half to the
             # back buffer (documented limitation; counted in st.spilled)
+            self._settle()
             half = _spill_half(st.buf, st.length, self._push)
             st.length -= half
             st.spilled += half
@@ -633,7 +635,7 @@ class NAFAgent:
                                                      self.buffer_size, rows)
 
     def end_episode(self, stream: int = 0, success: bool | None = None):
-        self._no_update_in_flight('end_episode')
+        self._settle()
         st = self._stream(stream)
         if st.length:
             self._push(st.buf[:st.length])
@@ -659,6 +661,7 @@ class NAFAgent:
 
     # -------------------------------------------------------------- learning
     def hard_update_target(self):
+        self._settle()
         with torch.no_grad():
             for pt, p in zip(self.target.parameters(), self.net.parameters()):
                 pt.copy_(p)
@@ -770,12 +773,13 @@ class NAFAgent:
         on the other core); without it, it runs here and now and update_end() only hands
         its result over. False: not ready (warm-up), nothing started.
 
-        Same results as update(): the update reads the back buffer, the pairs and the
-        networks, which only update_end(), end_episode() and act() touch (each refuses to run
-        while an update is in flight, as do save and load). steps_ahead counts env steps
-        taken but not yet observed: a trainer that starts the update before observing the step
-        it is taking passes 1, and the warm-up then ends where update() after observe() would
-        end it."""
+        Same results as update(): the update reads the back buffers and the networks; what
+        else reads or writes them (act, end_episode, an episode buffer spilling into the back
+        buffer, a target copy, save, load) first lets it finish (update_end() then returns
+        the kept result); update() and update_begin() refuse to run while one is in flight.
+        steps_ahead counts env steps taken but not yet observed: a trainer that starts the
+        update before observing the step it is taking passes 1, and the warm-up then ends
+        where update() after observe() would end it."""
         self._no_update_in_flight('update_begin')
         if not self.ready(steps_ahead):
             return False
@@ -793,13 +797,29 @@ class NAFAgent:
         if pending is None:
             return None
         kind, value = pending
-        if kind == 'done':
-            return value
-        return self._kernel_result(self._kernel.wait(), value)
+        if kind == 'kernel':
+            return self._kernel_result(self._kernel.wait(), value)
+        if isinstance(value, NonFiniteError):
+            raise value
+        return value
 
     def _no_update_in_flight(self, what: str):
         if self._pending is not None:
             raise RuntimeError(f'{what}() while an update is in flight: call update_end() first')
+
+    def _settle(self):
+        """Let an update running on the kernel's thread finish (its result, or its error,
+        kept for update_end()). Called first by everything that reads or writes what the update
+        touches: act (mu's weights), end_episode and a spilling episode buffer (the back
+        buffers, the target), save and load."""
+        if self._pending is None or self._pending[0] != 'kernel':
+            return
+        had_pairs = self._pending[1]
+        try:
+            result = self._kernel_result(self._kernel.wait(), had_pairs)
+        except NonFiniteError as e:
+            result = e
+        self._pending = ('done', result)
 
     def _thread_setup(self):
         """Per-thread CPU state, set in whichever thread updates (the node's executor thread,
@@ -1066,7 +1086,7 @@ class NAFAgent:
 
     # -------------------------------------------------------------- checkpoints
     def state_dict(self, include_buffer: bool | None = None) -> dict:
-        self._no_update_in_flight('state_dict')
+        self._settle()
         inc = self.config.checkpoint_buffer if include_buffer is None else include_buffer
         stream_ids = sorted(self.streams)
         noise = torch.tensor(np.stack([self.streams[i].noise for i in stream_ids])) \
@@ -1203,7 +1223,7 @@ class NAFAgent:
         return st
 
     def _load_state_dict(self, st: dict, path):
-        self._no_update_in_flight('load')
+        self._settle()
         if (int(st['obs_dim']), int(st['act_dim'])) != (self.obs_dim, self.act_dim):
             raise CheckpointError(f'{path}: checkpoint is for obs_dim={st["obs_dim"]}, '
                                   f'act_dim={st["act_dim"]}; this agent has obs_dim={self.obs_dim}, '

@@ -6,9 +6,9 @@ non-finite guard, fused Adam, policy average) in ATen, with the GIL released. It
 
 It is compiled on first use with torch.utils.cpp_extension (g++ and ninja; about 20 s) into
 torch's extension cache (``$TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``),
-under a name that carries a hash of the source and torch's version, so an edited source or
-another torch gets its own build and concurrent processes share one (torch locks the
-folder). ``tools/setup.sh`` builds it once (``python -m naf_agent_node.kernel``). Where it
+under a name that carries a hash of the source, its path and torch's version, so an edited
+source, another checkout or another torch gets its own build, and concurrent processes share
+one (torch locks the folder). ``tools/setup.sh`` builds it once (``python -m naf_agent_node.kernel``). Where it
 cannot be built (no compiler), ``load()`` returns None with the reason, and the agent falls
 back to ``backward: manual`` with a warning: same results, about twice the update time.
 """
@@ -31,7 +31,11 @@ _failure: str | None = None
 
 
 def build_name() -> str:
-    digest = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:12]
+    """The build's folder name: a hash of the source, its path and torch's version. The
+    path is in it because torch's ninja file names the source by path: two checkouts sharing
+    one folder would rebuild each other's build at every load."""
+    digest = hashlib.sha256(SOURCE.read_bytes() + str(SOURCE).encode()
+                            + torch.__version__.encode()).hexdigest()[:12]
     return f'muscle_naf_update_{digest}'
 
 

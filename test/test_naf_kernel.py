@@ -142,14 +142,21 @@ def test_update_in_flight_guards():
     ag = _filled(6)
     assert ag.update_end() is None                       # nothing started
     assert ag.update_begin()
-    for call in (lambda: ag.act(np.zeros(3), True), ag.end_episode, ag.update, ag.update_begin,
-                 ag.state_dict):
+    for call in (ag.update, ag.update_begin):            # one update at a time
         with pytest.raises(RuntimeError, match='in flight'):
             call()
     out = ag.update_end()
     assert set(out) >= {'loss', 'q'} and ag.updates == 1
     assert ag.update_end() is None
-    ag.act(np.zeros(3), True)
+    # what reads or writes the update's data lets it finish first; update_end() then hands
+    # over the kept result
+    for call in (lambda: ag.act(np.zeros(3), True), ag.end_episode, ag.state_dict,
+                 ag.hard_update_target):
+        assert ag.update_begin()
+        before = ag.updates
+        call()
+        assert ag._pending[0] == 'done' and ag.updates == before + 1
+        assert set(ag.update_end()) >= {'loss', 'q'}
     # not ready (warm-up): nothing starts; steps_ahead counts the step being taken
     fresh = NAFAgent(3, 6, AgentConfig(backward='cpp', warmup_steps=10))
     fresh._push(np.zeros((40, fresh._w), np.float32))
@@ -157,6 +164,21 @@ def test_update_in_flight_guards():
     assert not fresh.update_begin()
     assert fresh.update_begin(steps_ahead=1)
     assert fresh.update_end() is not None
+
+
+def test_an_episode_buffer_spilling_mid_update_waits_for_it():
+    """A running episode longer than the episode buffer spills into the back buffer, which
+    the in-flight update reads: the spill waits for the update."""
+    ag = _filled(6, episode_buffer_capacity=8, **_pair_kw('mse'))
+    size = ag.buffer_size
+    assert ag.update_begin()
+    for k in range(8):                                   # fills the episode buffer
+        ag.observe(np.zeros(3), np.full(6, 0.5), -1.0, np.zeros(3), False)
+        ag.observe_achieved(np.zeros(3), np.full(6, 0.5))
+    assert ag._pending[0] == 'kernel' and ag.buffer_size == size
+    ag.observe(np.zeros(3), np.full(6, 0.5), -1.0, np.zeros(3), False)   # spills
+    assert ag._pending[0] == 'done' and ag.buffer_size == size + 4
+    assert set(ag.update_end()) >= {'loss', 'q'}
 
 
 def test_kernel_refuses_a_non_finite_update_and_leaves_the_weights_alone():
