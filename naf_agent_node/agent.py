@@ -352,6 +352,7 @@ class NAFAgent:
             for p in self.avg.parameters():
                 p.requires_grad_(False)
         self._avg_params = list(self.avg.parameters()) if self.avg is not None else []
+        self._target_params = list(self.target.parameters())
         self.optim = self._make_optim()
         self._bind_optim_state()
         self._rng = np.random.default_rng(self.seed)                        # OU noise
@@ -662,9 +663,9 @@ class NAFAgent:
     # -------------------------------------------------------------- learning
     def hard_update_target(self):
         self._settle()
-        with torch.no_grad():
-            for pt, p in zip(self.target.parameters(), self.net.parameters()):
-                pt.copy_(p)
+        with torch.no_grad():   # one foreach op (per-tensor copies through Module.parameters()
+            # cost ~150 us, paid at every episode end, and late in training episodes last a step)
+            torch._foreach_copy_(self._target_params, self._params)
 
     def q_terms(self, s: torch.Tensor, a: torch.Tensor):
         """(q, v, mu, adv) for batches s (B, obs_dim), a (B, act_dim); differentiable."""
@@ -1065,7 +1066,7 @@ class NAFAgent:
                                      1.0 - self.average_rate(self.updates + 1))
         if c.target_update == 'soft':
             with torch.no_grad():
-                torch._foreach_lerp_(list(self.target.parameters()), params, c.tau)
+                torch._foreach_lerp_(self._target_params, params, c.tau)
         self._count_update()
         return out
 

@@ -32,6 +32,9 @@ class FutureRelabeller:
         previous_point_mass) -> (obs, reward, terminal). Deterministic per (seed, episode).
         Clears the episode."""
         steps, n = self.steps, len(self.steps)
+        if n < 2:      # no later positions (a one-step episode); skip making the generator
+            self.clear()
+            return
         rng = np.random.default_rng([self.seed, 2, int(episode)])
         for t in range(n - 1):
             action, prev, p, step = steps[t]

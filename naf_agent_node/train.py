@@ -131,6 +131,14 @@ class Trainer:
                     agent.observe_achieved(h_obs, a)
                     future.add(a, p_prev, info['point_mass'], info['step'])
                     p_prev = info['point_mass']
+                done = term or trunc
+                if done:
+                    # the episode's 'future' copies (its episode buffer) and the next reset (the
+                    # env) touch nothing the update reads: with the pipeline they run while it
+                    # runs; end_episode (the back buffer, the target) waits for it
+                    for h_obs, h_a, h_r, h_term in future.relabelled(relabel_future, agent.episodes):
+                        agent.observe_relabelled(h_obs, h_a, h_r, h_obs, h_term)
+                    next_obs, next_info = env.reset()
                 for k in range(ups):
                     st = end() if started and k == 0 else update()
                     if st is not None:
@@ -140,10 +148,8 @@ class Trainer:
                 ep_ret += r
                 ep_len += 1
                 obs = obs2
-                if term or trunc:
+                if done:
                     success = info.get('success')
-                    for h_obs, h_a, h_r, h_term in future.relabelled(relabel_future, agent.episodes):
-                        agent.observe_relabelled(h_obs, h_a, h_r, h_obs, h_term)
                     agent.end_episode(success=None if success is None else bool(success))
                     dist = float(info['distance']) if 'distance' in info else float('nan')
                     self.recent_dist.append(dist)
@@ -163,9 +169,9 @@ class Trainer:
                     self.history.append(row)
                     if writer is not None:
                         writer.writerow(row)
-                    self._apply_threshold()
+                    self._apply_threshold()   # applies from the next step on
                     ep_ret, ep_len, losses, qs, n_upd_ep = 0.0, 0, 0.0, 0.0, 0
-                    obs, info = env.reset()
+                    obs, info = next_obs, next_info
                     p_prev = info.get('point_mass')
                     if next_ckpt is not None and agent.total_steps >= next_ckpt:
                         self.checkpoint(f'checkpoints/step_{agent.total_steps:08d}.pt')

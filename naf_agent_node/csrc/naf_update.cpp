@@ -15,6 +15,8 @@
 #include <torch/csrc/utils/pybind.h>
 #include <pybind11/stl.h>
 
+#include <atomic>
+#include <chrono>
 #include <cmath>
 #include <condition_variable>
 #include <exception>
@@ -166,36 +168,40 @@ class UpdateKernel {
   // start(): the same update on the kernel's own thread (a native thread: it never needs the
   // GIL, so the caller's Python runs on meanwhile); wait() returns its result (or rethrows its
   // error). One update at a time: start() while one is in flight is refused.
+  //
+  // The hand-over is a spin on an atomic, not a condition variable: a futex wake-up cost
+  // ~60 us each way here (the woken thread is first scheduled on the waker's core). Between
+  // updates the worker spins for up to kSpin, then sleeps on the condition variable (a
+  // trainer that stops, checkpoints or evaluates does not keep a core busy).
   void start(const Tensor& idx, const std::optional<Tensor>& bc_idx, double lr, double avg_rate) {
-    std::unique_lock<std::mutex> lk(mu_);
-    if (job_ || running_ || done_) throw std::runtime_error("naf kernel: an update is already in flight");
+    if (state_.load(std::memory_order_acquire) != kIdle)
+      throw std::runtime_error("naf kernel: an update is already in flight");
     if (!worker_.joinable()) worker_ = std::thread([this] { loop_(); });
     job_ = Job{idx, bc_idx, lr, avg_rate};
-    cv_.notify_all();
+    state_.store(kPosted, std::memory_order_release);
+    std::lock_guard<std::mutex> lk(mu_);  // wake the worker if it went to sleep
+    if (sleeping_) cv_.notify_one();
   }
 
   std::vector<double> wait() {
-    std::unique_lock<std::mutex> lk(mu_);
-    if (!job_ && !running_ && !done_) throw std::runtime_error("naf kernel: no update in flight");
-    cv_.wait(lk, [this] { return done_; });
-    done_ = false;
-    if (error_) {
-      auto e = error_;
-      error_ = nullptr;
-      std::rethrow_exception(e);
-    }
-    return result_;
+    if (state_.load(std::memory_order_acquire) == kIdle)
+      throw std::runtime_error("naf kernel: no update in flight");
+    while (state_.load(std::memory_order_acquire) != kDone) pause_();
+    std::vector<double> r = std::move(result_);
+    std::exception_ptr e = error_;
+    error_ = nullptr;
+    job_.reset();
+    state_.store(kIdle, std::memory_order_release);
+    if (e) std::rethrow_exception(e);
+    return r;
   }
 
-  bool in_flight() {
-    std::lock_guard<std::mutex> lk(mu_);
-    return job_.has_value() || running_ || done_;
-  }
+  bool in_flight() { return state_.load(std::memory_order_acquire) != kIdle; }
 
   ~UpdateKernel() {
     {
       std::lock_guard<std::mutex> lk(mu_);
-      stop_ = true;
+      stop_.store(true, std::memory_order_release);
       cv_.notify_all();
     }
     if (worker_.joinable()) worker_.join();
@@ -207,32 +213,48 @@ class UpdateKernel {
     std::optional<Tensor> bc_idx;
     double lr, avg_rate;
   };
+  enum : int { kIdle = 0, kPosted = 1, kDone = 2 };
+  static constexpr auto kSpin = std::chrono::milliseconds(2);
+
+  static void pause_() {
+#if defined(__x86_64__) || defined(__i386__)
+    __builtin_ia32_pause();
+#else
+    std::this_thread::yield();
+#endif
+  }
 
   void loop_() {
     // per-thread CPU state, as NAFAgent.update() sets it for Python threads
     at::set_num_threads(static_cast<int>(num_threads_));
     if (flush_denormal_) at::globalContext().setFlushDenormal(true);
-    std::unique_lock<std::mutex> lk(mu_);
     while (true) {
-      cv_.wait(lk, [this] { return stop_ || job_.has_value(); });
-      if (stop_) return;
-      Job job = std::move(*job_);
-      job_.reset();
-      running_ = true;
-      lk.unlock();
+      auto since = std::chrono::steady_clock::now();
+      while (state_.load(std::memory_order_acquire) != kPosted) {
+        if (stop_.load(std::memory_order_acquire)) return;
+        if (std::chrono::steady_clock::now() - since < kSpin) {
+          pause_();
+          continue;
+        }
+        std::unique_lock<std::mutex> lk(mu_);
+        sleeping_ = true;
+        cv_.wait(lk, [this] {
+          return stop_.load(std::memory_order_acquire) ||
+                 state_.load(std::memory_order_acquire) == kPosted;
+        });
+        sleeping_ = false;
+        since = std::chrono::steady_clock::now();
+      }
       std::vector<double> r;
       std::exception_ptr err;
       try {
-        r = update(job.idx, job.bc_idx, job.lr, job.avg_rate);
+        r = update(job_->idx, job_->bc_idx, job_->lr, job_->avg_rate);
       } catch (...) {
         err = std::current_exception();
       }
-      lk.lock();
       result_ = std::move(r);
       error_ = err;
-      running_ = false;
-      done_ = true;
-      cv_.notify_all();
+      state_.store(kDone, std::memory_order_release);
     }
   }
 
@@ -426,11 +448,13 @@ class UpdateKernel {
          adam_eps_ = 0, beta1_ = 0, beta2_ = 0, tau_ = 0;
   int64_t num_threads_ = 1;
   bool flush_denormal_ = true;
-  std::mutex mu_;
+  std::mutex mu_;                 // with cv_: the worker's sleep between bursts of updates
   std::condition_variable cv_;
+  bool sleeping_ = false;
   std::thread worker_;
-  std::optional<Job> job_;
-  bool running_ = false, done_ = false, stop_ = false;
+  std::atomic<int> state_{kIdle};  // kIdle -> (start) kPosted -> (worker) kDone -> (wait) kIdle
+  std::atomic<bool> stop_{false};
+  std::optional<Job> job_;        // written by start, read by the worker (ordered by state_)
   std::vector<double> result_;
   std::exception_ptr error_;
   bool huber_ = false, softplus_ = true, v_output_relu_ = false, unit_bounds_ = true,
