@@ -816,6 +816,7 @@ class NAFAgent:
         if self._pending is None or self._pending[0] != 'kernel':
             return
         had_pairs = self._pending[1]
+        self._pending = None    # (_kernel_result may copy the target, which settles again)
         try:
             result = self._kernel_result(self._kernel.wait(), had_pairs)
         except NonFiniteError as e:

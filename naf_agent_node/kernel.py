@@ -4,11 +4,12 @@
 non-finite guard, fused Adam, policy average) in ATen, with the GIL released. It is the
 ``backward: manual`` maths op for op; ``test_naf_kernel.py`` checks it against autograd.
 
-It is compiled on first use with torch.utils.cpp_extension (g++ and ninja; about 20 s) into
-torch's extension cache (``$TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``),
-under a name that carries a hash of the source, its path and torch's version, so an edited
-source, another checkout or another torch gets its own build, and concurrent processes share
-one (torch locks the folder). ``tools/setup.sh`` builds it once (``python -m naf_agent_node.kernel``). Where it
+It is compiled on first use with torch.utils.cpp_extension (g++ and ninja; about 15 s) into
+``csrc/build/`` beside the source (gitignored; where that is not writable, and whenever
+``$TORCH_EXTENSIONS_DIR`` is set, into torch's extension cache instead), in a folder whose
+name carries a hash of the source, its path and torch's version, so an edited source,
+another checkout or another torch gets its own build, and concurrent processes share one
+(torch locks the folder). Not in ``~/.cache``: a node must not write to its user's home. ``tools/setup.sh`` builds it once (``python -m naf_agent_node.kernel``). Where it
 cannot be built (no compiler), ``load()`` returns None with the reason, and the agent falls
 back to ``backward: manual`` with a warning: same results, about twice the update time.
 """
@@ -48,8 +49,9 @@ def load(verbose: bool = False):
         try:
             _ninja_on_path()
             from torch.utils.cpp_extension import load as cpp_load
-            _module = cpp_load(name=build_name(), sources=[str(SOURCE)],
-                               extra_cflags=['-O3'], verbose=verbose)
+            name = build_name()
+            _module = cpp_load(name=name, sources=[str(SOURCE)], extra_cflags=['-O3'],
+                               build_directory=_build_directory(name), verbose=verbose)
         except Exception as e:  # noqa: BLE001 - a missing compiler/ninja, a build error, ...
             lines = [x.strip() for x in str(e).strip().splitlines() if x.strip()]
             # the compiler's own first error line, else torch's summary
@@ -57,6 +59,19 @@ def load(verbose: bool = False):
             detail = (errors or lines or [type(e).__name__])[0]
             _failure = f'{type(e).__name__}: {detail[:300]}'
         return _module
+
+
+def _build_directory(name: str) -> str | None:
+    """csrc/build/<name> (made here), or None for torch's own choice: when
+    $TORCH_EXTENSIONS_DIR is set, or where the package's folder is not writable."""
+    if os.environ.get('TORCH_EXTENSIONS_DIR'):
+        return None
+    folder = SOURCE.parent / 'build' / name
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    return str(folder) if os.access(folder, os.W_OK) else None
 
 
 def _ninja_on_path():

@@ -157,6 +157,14 @@ def test_update_in_flight_guards():
         call()
         assert ag._pending[0] == 'done' and ag.updates == before + 1
         assert set(ag.update_end()) >= {'loss', 'q'}
+    # a settle that ends on a target copy (target_update='steps') settles only once
+    steps = _filled(6, target_update='steps', target_update_interval=1)
+    assert steps.update_begin()
+    steps.act(np.zeros(3), True)
+    assert steps._pending[0] == 'done' and steps.updates == 1
+    assert steps.update_end() is not None
+    for p, q in zip(steps.target.parameters(), steps.net.parameters()):
+        assert torch.equal(p, q)
     # not ready (warm-up): nothing starts; steps_ahead counts the step being taken
     fresh = NAFAgent(3, 6, AgentConfig(backward='cpp', warmup_steps=10))
     fresh._push(np.zeros((40, fresh._w), np.float32))
