@@ -196,7 +196,12 @@ def test_kernel_refuses_a_non_finite_update_and_leaves_the_weights_alone():
         ag.net.vl_weights[0][0, 0] = float('nan')
     before = [p.detach().clone() for p in ag.net.parameters()]
     step = float(ag._step)
-    for run in (ag.update, lambda: (ag.update_begin(), ag.update_end())):
+    def settled_by_act():   # act waits for the update; update_end() raises its error
+        ag.update_begin()
+        ag.act(np.zeros(3), True)
+        assert ag._pending[0] == 'done'
+        ag.update_end()
+    for run in (ag.update, lambda: (ag.update_begin(), ag.update_end()), settled_by_act):
         with pytest.raises(NonFiniteError, match='weights left unchanged'):
             run()
         assert ag._pending is None
