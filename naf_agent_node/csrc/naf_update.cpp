@@ -25,6 +25,7 @@
 #include <optional>
 #include <string>
 #include <thread>
+#include <tuple>
 #include <vector>
 
 namespace py = pybind11;
@@ -69,7 +70,7 @@ void mlp_grads(const TL& hs, const TL& ws, const Tensor& dout, int64_t rows, TL&
 
 template <typename T>
 T get(const py::dict& d, const char* key) {
-  if (!d.contains(key)) throw std::invalid_argument(std::string("naf kernel: option ") + key);
+  if (!d.contains(key)) throw std::invalid_argument(std::string("naf kernel: missing option ") + key);
   return d[key].cast<T>();
 }
 
