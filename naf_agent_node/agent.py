@@ -1132,8 +1132,11 @@ class NAFAgent:
                 st['bc_buffer_pos'] = self._bc_pos
         return st
 
-    def save(self, path) -> pathlib.Path:
-        """Atomic write (temp file in the same folder + os.replace)."""
+    def save(self, path, before_replace=None) -> pathlib.Path:
+        """Atomic write (temp file in the same folder + os.replace). before_replace: called
+        once the temp file is complete, just before it replaces path (the node keeps the
+        checkpoint it replaces as checkpoint_previous.pt there: the two then differ at every
+        moment but the microseconds between that and the replace)."""
         path = pathlib.Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
@@ -1142,6 +1145,8 @@ class NAFAgent:
                 torch.save(self.state_dict(), f)
                 f.flush()
                 os.fsync(f.fileno())
+            if before_replace is not None:
+                before_replace()
             os.replace(tmp, path)
         except BaseException:
             try:

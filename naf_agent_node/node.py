@@ -426,13 +426,18 @@ class NafAgentNode(Node):
 
     def save_checkpoint(self, name: str) -> pathlib.Path:
         path = self.run_dir / f'checkpoint_{name}.pt'
+        rotate = None
         if name == 'latest':
             # The last good one stays as checkpoint_previous.pt (a hard link, so
-            # checkpoint_latest.pt exists at every moment); the save itself is atomic.
+            # checkpoint_latest.pt exists at every moment); the save itself is atomic. The
+            # link is made once the new file is written, just before it replaces the old:
+            # made first, previous and latest were one file for the whole write (a kill
+            # then left no older checkpoint; test_faults caught it)
             if self.latest_is_good:
-                rotate_checkpoint(path, self.run_dir / 'checkpoint_previous.pt')
+                def rotate():
+                    rotate_checkpoint(path, self.run_dir / 'checkpoint_previous.pt')
             self.latest_is_good = True
-        self.agent.save(path)
+        self.agent.save(path, before_replace=rotate)
         self.last_checkpoint_step = self.agent.total_steps
         return path
 

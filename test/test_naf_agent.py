@@ -184,6 +184,26 @@ class _Evil:
         return (os.system, ('touch ' + str(_Evil.flag),))
 
 
+def test_save_hands_over_before_replacing_once_the_new_file_is_complete(tmp_path):
+    """The node keeps the replaced checkpoint as checkpoint_previous.pt in before_replace: by
+    then the new file must be complete and the old one still in place."""
+    ag = NAFAgent(3, 6, AgentConfig(), seed=0)
+    path = tmp_path / 'c.pt'
+    ag.save(path)
+    old = path.read_bytes()
+    ag.total_steps = 7
+    seen = {}
+
+    def hook():
+        tmps = list(tmp_path.glob('c.pt.*.tmp'))
+        seen['old in place'] = path.read_bytes() == old
+        seen['new complete'] = len(tmps) == 1 and int(torch.load(
+            tmps[0], weights_only=True)['counters']['total_steps']) == 7
+    ag.save(path, before_replace=hook)
+    assert seen == {'old in place': True, 'new complete': True}
+    assert NAFAgent.load(path).total_steps == 7 and not list(tmp_path.glob('*.tmp'))
+
+
 def test_malicious_and_foreign_checkpoints_refused(tmp_path):
     flag = tmp_path / 'pwned'
     _Evil.flag = flag
