@@ -501,8 +501,8 @@ class NAFAgent:
         self._kernel = kernel.bind(self)
         if self._kernel is None:
             warnings.warn(f"backward='cpp': the C++ update kernel is not available "
-                          f"({kernel.failure()}); using backward='manual' (same maths, about "
-                          f"twice the update time)", RuntimeWarning, stacklevel=3)
+                          f"({kernel.failure()}); using backward='manual' (same maths, ~"
+                          f"1.6x the update time)", RuntimeWarning, stacklevel=3)
 
     def _stream(self, stream: int) -> _Stream:
         s = self.streams.get(stream)
@@ -663,8 +663,8 @@ class NAFAgent:
     # -------------------------------------------------------------- learning
     def hard_update_target(self):
         self._settle()
-        with torch.no_grad():   # one foreach op (per-tensor copies through Module.parameters()
-            # cost ~150 us, paid at every episode end, and late in training episodes last a step)
+        with torch.no_grad():   # one foreach op: copies through Module.parameters() were most
+            # of end_episode (130 -> 63 us), and late in training episodes last a step
             torch._foreach_copy_(self._target_params, self._params)
 
     def q_terms(self, s: torch.Tensor, a: torch.Tensor):

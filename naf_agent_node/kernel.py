@@ -9,9 +9,10 @@ It is compiled on first use with torch.utils.cpp_extension (g++ and ninja; about
 ``$TORCH_EXTENSIONS_DIR`` is set, into torch's extension cache instead), in a folder whose
 name carries a hash of the source, its path and torch's version, so an edited source,
 another checkout or another torch gets its own build, and concurrent processes share one
-(torch locks the folder). Not in ``~/.cache``: a node must not write to its user's home. ``tools/setup.sh`` builds it once (``python -m naf_agent_node.kernel``). Where it
-cannot be built (no compiler), ``load()`` returns None with the reason, and the agent falls
-back to ``backward: manual`` with a warning: same results, about twice the update time.
+(torch locks the folder). Not in ``~/.cache``: a node must not write to its user's home.
+``tools/setup.sh`` builds it once (``python -m naf_agent_node.kernel``). Where it cannot be
+built (no compiler), ``load()`` returns None with the reason, and the agent falls back to
+``backward: manual`` with a warning: the same maths, ~1.6x the update time.
 """
 from __future__ import annotations
 
@@ -117,7 +118,7 @@ def bind(agent):
     helpers = [agent._rows, agent._cols, agent._scatter, agent._rows_onehot,
                agent._low_t, agent._scale_t]
     avg = [p.detach() for p in agent._avg_params]
-    soft = [p.detach() for p in agent.target.parameters()] if c.target_update == 'soft' else []
+    soft = agent._target_params if c.target_update == 'soft' else []
     return mod.UpdateKernel(opt, params, agent._exp_avgs, agent._exp_avg_sqs, agent._step,
                             layers, agent._masked_idx, agent._masks, tv_w + tv_b,
                             agent.buffer, agent.bc_buffer, helpers, avg, soft)

@@ -184,12 +184,10 @@ class Trainer:
                     bar.set_postfix(self.postfix(), refresh=False)
         except NonFiniteError as e:
             status = f'non-finite: {e}'
-            self._settle_update()
             self.checkpoint('checkpoint_nonfinite.pt')
             raise
         except KeyboardInterrupt:
             status = 'interrupted'
-            self._settle_update()
             self.checkpoint('checkpoint_interrupted.pt')
             raise
         finally:
@@ -208,9 +206,10 @@ class Trainer:
                 'updates': agent.updates, 'wall_s': self.wall}
 
     def _settle_update(self):
-        """An update still in flight when the loop is left (an env error, Ctrl-C): let it
-        finish, so that the checkpoint holds weights it has finished with. A non-finite one
-        left the weights unchanged; its error was already raised or is not the one to report."""
+        """An update still in flight when the loop is left (an env error, Ctrl-C): collect
+        it, so the agent takes updates again (a checkpoint taken before this waits for it by
+        itself). A non-finite one left the weights unchanged; its error was already raised or
+        is not the one to report."""
         from .agent import NonFiniteError
         try:
             self.agent.update_end()

@@ -197,8 +197,6 @@ class UpdateKernel {
     return r;
   }
 
-  bool in_flight() { return state_.load(std::memory_order_acquire) != kIdle; }
-
   ~UpdateKernel() {
     {
       std::lock_guard<std::mutex> lk(mu_);
@@ -473,6 +471,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
            py::arg("avg_rate"))
       .def("gradients", &UpdateKernel::gradients, py::arg("idx"), py::arg("bc_idx"),
            py::call_guard<py::gil_scoped_release>())
-      .def("wait", &UpdateKernel::wait, py::call_guard<py::gil_scoped_release>())
-      .def("in_flight", &UpdateKernel::in_flight);
+      .def("wait", &UpdateKernel::wait, py::call_guard<py::gil_scoped_release>());
 }
