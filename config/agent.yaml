@@ -17,7 +17,8 @@
 #   --set ou_sigma_end=0.05 --set ou_anneal_steps=100000
 # Speed (session 6): the update runs in C++ (backward: cpp) and, in the in-process trainer,
 # on its own thread while the env steps (pipeline: true); --set backward=manual
-# --set pipeline=false is the same maths in Python, ~1.7x slower per step.
+# --set pipeline=false is the same maths in Python: 691 against 1749 steps/s on point2d_6
+# (bench/bench_naf_speed.py, docs/RESULTS.md 5).
 # Read by `python -m naf_agent_node.train` and by the ROS agent node (naf_agent_node).
 # Sections are for reading only: they are flattened, so every key is unique across them.
 # Override from the command line: --set key=value (e.g. --set lr=0.001 --set hidden_mu=[64,64]).
@@ -54,7 +55,7 @@ learning:
                             # about the last 20 % of the updates, at most 1/(1-b) of them
                             # (0.99995: 20k). Exploration keeps the online mu. 0 = off
   backward: cpp             # cpp: the hand-written gradients + Adam in C++ (ATen), GIL released;
-                            # built on first use (~20 s, tools/setup.sh does it), falls back to
+                            # built on first use (~15 s, tools/setup.sh does it), falls back to
                             # manual with a warning where it cannot be built | manual: the same
                             # in Python (~1.6x slower update) | autograd (reference, ~2x slower)
 replay:                     # dual buffer: episode buffer -> back buffer at episode end
