@@ -29,8 +29,8 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
-            'muscle_sim_node = muscle_sim_node.node:main',
-            'naf_agent_node = naf_agent_node.node:main',
+            'muscle_sim_node = muscle_naf.sim_node:main',
+            'naf_agent_node = muscle_naf.agent_node:main',
             'episode_recorder = muscle_naf.recorder:main',
             'muscle_naf_bringup = muscle_naf.bringup:entry',
             'bag_replay = muscle_naf.bag_replay:main',

@@ -5,22 +5,24 @@
 
 Reports, per env:
   - env only: env.step() with random actions (steps/s): the simulator's own ceiling;
-  - update only (us per update, batch 32) for three implementations:
-      naive    -- a straightforward NAF: three nn.Sequential nets, P = L L^T formed,
-                  torch.optim.Adam.step(), zero_grad(), autograd (the "before");
-      autograd -- this package's fused block-diagonal net, numpy sampling/target, fused Adam
-                  kernel called directly, autograd backward (backward=autograd);
-      manual   -- the same with hand-written gradients (backward=manual, AgentConfig's default);
-      cpp      -- the same maths in C++ (backward=cpp, naf_agent_node/csrc/naf_update.cpp);
+  - update only (us per update, batch 32, AgentConfig's network sizes) and act (us per
+    call), for:
+      naive    -- a textbook NAF, the baseline: three nn.Sequential nets, P = L L^T formed,
+                  torch.optim.Adam.step(), zero_grad(), autograd (update only);
+      autograd -- this package's agent with backward=autograd (AgentConfig's default):
+                  objective.py's specification differentiated by autograd, V|L fused
+                  block-diagonal, the fused Adam kernel called directly;
+      cpp      -- the same maths by hand in C++, GIL released (backward=cpp,
+                  naf_agent_node/csrc/naf_update.cpp);
   - full training loop: naf_agent_node.train.Trainer itself (act + env.step + observe +
     hindsight copies + update + curriculum) in steps/s, with the shipped config/agent.yaml
-    (or with --set overrides): train_steps_per_s as configured (shipped: backward=cpp with
-    pipeline=true, the update on the kernel's thread while the env steps), and
+    (or with --set overrides): train_steps_per_s with pipeline=true (with backward=cpp the
+    update runs on the kernel's thread while the env steps) and
     train_steps_per_s_sequential with pipeline=false; then that agent's update alone
     (update_us_shipped). A pipelined loop runs on two cores, so its steps per CPU second
     count both.
-With --profile, the torch.profiler top ops of naive, manual and cpp are printed
-("before/after"; the cpp kernel's ATen ops are recorded from its calling thread).
+With --profile, the torch.profiler top ops of naive, autograd and cpp updates are printed
+(the cpp kernel's ATen ops are recorded from its calling thread).
 """
 from __future__ import annotations
 
@@ -36,13 +38,14 @@ import torch
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 torch.set_num_threads(1)
 
+from naf_agent_node import kernel  # noqa: E402
 from naf_agent_node.agent import NAFAgent  # noqa: E402
 from naf_agent_node.config import AgentConfig, load_agent_config  # noqa: E402
 from naf_agent_node.envutil import env_dims, make_env  # noqa: E402
 
 
 class NaiveNAF:
-    """The textbook implementation, for the 'before' figure."""
+    """The textbook implementation: the baseline figure."""
 
     def __init__(self, d, n, hidden=32, lr=0.01):
         def mlp(out):
@@ -85,6 +88,7 @@ class NaiveNAF:
 
 
 def _filled_agent(d, n, backward, lo=0.0, hi=1.0):
+    """An agent of AgentConfig's defaults with this backward, 1000 steps in its back buffer."""
     ag = NAFAgent(d, n, AgentConfig(backward=backward), seed=0, action_low=lo, action_high=hi)
     rng = np.random.default_rng(0)
     for i in range(1000):
@@ -160,14 +164,18 @@ def main():
         r = {'obs_dim': d, 'act_dim': n}
         r['env_only_steps_per_s'], r['env_only_steps_per_cpu_s'] = env_only(env, args.steps)
         naive = NaiveNAF(d, n)
-        torch.set_flush_denormal(False)   # the textbook "before" (the agents' update sets it)
+        torch.set_flush_denormal(False)   # the textbook baseline (the agents' update sets it)
         r['update_us_naive'], r['update_cpu_us_naive'] = time_updates(naive.update)
-        for bw in ('autograd', 'manual', 'cpp'):
+        for bw in ('autograd', 'cpp'):
+            if bw == 'cpp' and kernel.load() is None:     # not timed as 'cpp' on the fallback
+                r['cpp_unavailable'] = kernel.failure()
+                continue
             ag = _filled_agent(d, n, bw, lo, hi)
             r[f'update_us_{bw}'], r[f'update_cpu_us_{bw}'] = time_updates(ag.update)
             r[f'act_us_{bw}'], r[f'act_cpu_us_{bw}'] = time_updates(
                 lambda: ag.act(np.zeros(d, np.float32), True))
-        ag = NAFAgent.for_env(env, load_agent_config(None, args.set), seed=0)   # shipped config
+        # the shipped config (with --set overrides), pipelined, then sequential
+        ag = NAFAgent.for_env(env, load_agent_config(None, args.set + ['pipeline=true']), seed=0)
         results['train_config'] = json.loads(ag.config.to_json())
         train_loop(env, ag, 300)     # warm-up (no updates yet)
         r['train_steps_per_s'], r['train_steps_per_cpu_s'] = train_loop(env, ag, args.steps)
@@ -182,12 +190,12 @@ def main():
         print(eid, json.dumps({k: round(v, 1) if isinstance(v, float) else v for k, v in r.items()}),
               flush=True)
         if args.profile:
-            print(f'--- profile BEFORE (naive), {eid} ---')
-            print(profile_table(naive.update))
-            print(f'--- profile AFTER (manual), {eid} ---')
-            print(profile_table(_filled_agent(d, n, 'manual', lo, hi).update))
-            print(f'--- profile AFTER (cpp), {eid} ---')
-            print(profile_table(_filled_agent(d, n, 'cpp', lo, hi).update))
+            for name in ('naive', 'autograd', 'cpp'):
+                if name == 'cpp' and kernel.load() is None:
+                    continue
+                fn = naive.update if name == 'naive' else _filled_agent(d, n, name, lo, hi).update
+                print(f'--- profile ({name}), {eid} ---')
+                print(profile_table(fn))
         env.close()
     if args.out:
         out = pathlib.Path(args.out)

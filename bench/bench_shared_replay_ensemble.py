@@ -3,12 +3,13 @@
     .venv/bin/python bench/bench_shared_replay_ensemble.py --env point2d_6 --members 2 --steps 100000
 
 Member 0 is an ordinary shipped-config agent that acts and explores; members 1..K-1 (other
-network seeds, own minibatches) store exactly the same transitions, hindsight copies included,
-and take one update per env step each, but never act. At the end each member's greedy policy
-and the ensemble (members' actions averaged) are evaluated on the benchmark's test targets.
-If the ensemble gains about 1/sqrt(K) over a member, the error is update noise that one
-stream of experience can average away, at K times the update cost; if not, the members share
-the data's bias. Session 3 found two independently seeded runs averaged gain ~1/sqrt(2).
+network seeds, own minibatches) store exactly the same transitions and hindsight pairs,
+hindsight copies included, and take one update per env step each, but never act. At the end
+each member's greedy policy and the ensemble (members' actions averaged) are evaluated on the
+benchmark's test targets. If the ensemble gains about 1/sqrt(K) over a member, the error is
+update noise that one stream of experience can average away, at K times the update cost; if
+not, the members share the data's bias. (Compare: two independently seeded runs, averaged,
+gain about 1/sqrt(2), docs/RESULTS.md 2b.)
 """
 from __future__ import annotations
 
@@ -49,6 +50,7 @@ class SharedReplay:
     # every member stores the same experience
     observe = _to_every_member('observe')
     observe_relabelled = _to_every_member('observe_relabelled')
+    observe_achieved = _to_every_member('observe_achieved')
     end_episode = _to_every_member('end_episode')
     discard_episode = _to_every_member('discard_episode')
 
@@ -58,6 +60,16 @@ class SharedReplay:
             st = m.update()
             out = out if out is not None else st
         return out
+
+    # the trainer's pipeline (config pipeline: true): every member's update starts before the
+    # env step (with backward: cpp each on its own kernel thread) and is collected after it.
+    # The members hold the same experience, so they are ready alike.
+    def update_begin(self, steps_ahead=0):
+        return any([m.update_begin(steps_ahead) for m in self.members])
+
+    def update_end(self):
+        out = [m.update_end() for m in self.members]
+        return next((st for st in out if st is not None), None)
 
 
 def main(argv=None):

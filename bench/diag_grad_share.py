@@ -5,10 +5,12 @@
 Trains the shipped config (plus key=value overrides) in-process for the given env steps, then
 prints the norm of the gradient on mu's parameters of the TD loss, of hindsight_bc times its
 regression and of hindsight_model times the distal-teacher term, each averaged over 50 fresh
-batches (autograd, the same terms as NAFAgent._pair_loss).
+batches (autograd on the terms of naf_agent_node/objective.py; the pair terms only when the
+pair ring holds a batch).
 """
 from __future__ import annotations
 
+import argparse
 import pathlib
 import sys
 
@@ -21,18 +23,31 @@ sys.path.insert(0, str(HERE))
 torch.set_num_threads(1)
 
 from bench_naf_speed import train_loop  # noqa: E402
-from naf_agent_node.agent import NAFAgent, _mlp  # noqa: E402
+from naf_agent_node import objective  # noqa: E402
+from naf_agent_node.agent import NAFAgent  # noqa: E402
 from naf_agent_node.config import load_agent_config  # noqa: E402
 from naf_agent_node.envutil import make_env  # noqa: E402
+from naf_agent_node.networks import mlp  # noqa: E402
 
 
-def main():
-    env_id, steps = sys.argv[1], int(sys.argv[2])
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('env', help='env id, e.g. point2d_6')
+    p.add_argument('steps', type=int, help='env steps to train first')
+    p.add_argument('overrides', nargs='*', metavar='KEY=VALUE',
+                   help='overrides of the shipped config/agent.yaml')
+    args = p.parse_args(argv)
+    env_id, steps = args.env, args.steps
     env = make_env(env_id)
-    ag = NAFAgent.for_env(env, load_agent_config(None, sys.argv[3:]), seed=0)
+    ag = NAFAgent.for_env(env, load_agent_config(None, args.overrides), seed=0)
     train_loop(env, ag, steps)
-    c, d, n = ag.config, ag.obs_dim, ag.act_dim
-    mu_params = list(ag.net.mu_weights) + list(ag.net.mu_biases)
+    c, d = ag.config, ag.obs_dim
+    net, back, pairs = ag.net, ag.replay.back, ag.replay.back_pairs
+    mu_params = list(net.mu_weights) + list(net.mu_biases)
+    low = torch.from_numpy(ag.action_low)
+    scale = torch.from_numpy(ag.action_high - ag.action_low)
+    frozen = ([w.detach() for w in net.model_weights], [b.detach() for b in net.model_biases])
+    rng = np.random.default_rng(0)
 
     def norm(loss):
         g = torch.autograd.grad(loss, mu_params, allow_unused=True, retain_graph=True)
@@ -40,19 +55,21 @@ def main():
 
     rows = {'td': [], 'bc': [], 'distal': []}
     for _ in range(50):
-        b = ag._buf_np[ag._srng.integers(0, ag.buffer_size, c.batch_size)]
-        y = b[:, d + n] + np.float32(c.gamma) * b[:, d + n + 1] * ag.target_v(b[:, d + n + 2:])
-        bt = torch.from_numpy(b)
-        q = ag.q_terms(bt[:, :d], bt[:, d:d + n])[0]
-        rows['td'].append(norm(torch.nn.functional.mse_loss(q, torch.from_numpy(y))))
-        bc = torch.from_numpy(ag._bc_np[ag._srng.integers(0, ag.bc_size, c.batch_size)])
-        s, a = bc[:, :d], bc[:, d:]
-        mu = torch.sigmoid(ag.net.mu_forward(s) * c.mu_slope)
-        rows['bc'].append(c.hindsight_bc * norm((mu - a).square().sum(1).mean()))
-        if c.hindsight_model > 0:
-            f = _mlp(mu, [w.detach() for w in ag.net.model_weights],
-                     [w.detach() for w in ag.net.model_biases])
-            rows['distal'].append(c.hindsight_model * norm((f - s).square().sum(1).mean()))
+        batch = back.data[torch.from_numpy(rng.integers(0, back.size, c.batch_size))]
+        terms = objective.losses(net, ag.target, batch, None, c, low, scale)
+        rows['td'].append(norm(terms.td))
+        if pairs.size < c.batch_size:
+            continue
+        pb = pairs.data[torch.from_numpy(rng.integers(0, pairs.size, c.batch_size))]
+        s_p, a_p = pb[:, :d], pb[:, d:]
+        mu_p = objective.logistic(net.mu_forward(s_p), c)
+        rows['bc'].append(c.hindsight_bc * norm((mu_p - a_p).square().sum(1).mean()))
+        if c.hindsight_model > 0:   # on the pairs' and the replay batch's observations
+            s = batch[:, :d]
+            mu = objective.logistic(net.mu_forward(s), c)
+            teacher = sum((mlp(m, *frozen) - obs).square().sum(1).mean()
+                          for m, obs in ((mu_p, s_p), (mu, s)))
+            rows['distal'].append(c.hindsight_model * norm(teacher))
     print(env_id, steps, ' '.join(f'{k} {np.mean(v):.4g}' for k, v in rows.items() if v))
 
 

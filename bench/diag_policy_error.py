@@ -103,6 +103,12 @@ def mlp_net(inputs, hidden, outputs):
     return torch.nn.Sequential(*layers, torch.nn.Linear(prev, outputs))
 
 
+def agent_pairs(agent):
+    """The (achieved observation | action) pairs in an agent's pair ring (both normalised)."""
+    ring = agent.replay.back_pairs
+    return ring.data[:ring.size]
+
+
 def fit_distal(agent, seed, model_epochs, mu_epochs, lr=3e-4, hidden=(128, 128)):
     """Offline distal teacher on a checkpoint's hindsight pairs (what hindsight_model does
     online): a forward model f(a) -> P fitted to the pairs (batch 256, lr 1e-3 decayed),
@@ -110,7 +116,10 @@ def fit_distal(agent, seed, model_epochs, mu_epochs, lr=3e-4, hidden=(128, 128))
     64). Returns (policy obs -> excitation, f's RMSE on 5000 held-out pairs in mm)."""
     import torch
     d, n, m = agent.obs_dim, agent.act_dim, agent.config.mu_slope
-    pairs = agent.bc_buffer[:agent.bc_size].clone()
+    pairs = agent_pairs(agent).clone()
+    if pairs.shape[0] < 5000 + 256:
+        raise SystemExit(f'--fit-distal holds out 5000 pairs and fits in batches of 256: the '
+                         f'checkpoint has {pairs.shape[0]} pairs')
     torch.manual_seed(seed)
     perm = torch.randperm(pairs.shape[0])
     val, train = pairs[perm[:5000]], pairs[perm[5000:]]
@@ -188,11 +197,13 @@ def fit_mu(x, y, seed, epochs, overrides=(), lr=1e-3, lr_end=None, scale=None):
 def pair_check(env, agent, n, seed=0, policy=None):
     """Sampled hindsight_bc pairs (P, a) of an agent: RMSE (mm) from P of where the label a
     lands from rest, and of where mu(P) lands (or policy(P)); mean |mu(P) - a| per muscle."""
-    if not agent.bc_size:
-        raise SystemExit('the checkpoint holds no hindsight_bc pairs (hindsight_bc off, or '
+    pairs = agent_pairs(agent)
+    if not pairs.shape[0]:
+        raise SystemExit('the checkpoint holds no hindsight pairs (hindsight_bc and '
+                         'hindsight_model off, or '
                          'saved with checkpoint_buffer=false)')
     task, d = env.unwrapped.task, agent.obs_dim
-    pairs = agent.bc_buffer[np.random.default_rng(seed).integers(0, agent.bc_size, n)].numpy()
+    pairs = pairs[np.random.default_rng(seed).integers(0, pairs.shape[0], n)].numpy()
     targets = pairs[:, :d] / agent._obs_inv_half + agent._obs_centre
     labels = pairs[:, d:] * agent._scale + agent.action_low
 
@@ -255,10 +266,10 @@ def main(argv=None):
             out['pair_check'] = pair_check(env, agents[0], args.pair_check, args.seed)
             if args.fit_pairs:
                 ag = agents[0]
-                pairs = ag.bc_buffer[:ag.bc_size].numpy()
+                pairs = agent_pairs(ag).numpy()
                 policy = fit_mu(pairs[:, :ag.obs_dim], pairs[:, ag.obs_dim:], args.seed,
                                 args.epochs, args.set, args.lr, args.lr_end, ag.normalize_obs)
-                out['source'] = f'mu fitted to the {ag.bc_size} pairs of {args.checkpoint[0]}'
+                out['source'] = f'mu fitted to the {len(pairs)} pairs of {args.checkpoint[0]}'
                 out['pair_check_fitted'] = pair_check(env, ag, args.pair_check, args.seed, policy)
         if args.fit_distal:
             if len(agents) != 1:

@@ -1,4 +1,4 @@
-"""Soak test of the lock-step training stack (issue 7; a benchmark, not run in CI).
+"""Soak test of the lock-step training stack (a benchmark, not run in CI).
 
     python bench/soak.py --duration 600 --restart-every 120 --drop 0.01
 

@@ -1,24 +1,11 @@
-# NAF agent hyper-parameters: ONE set for every environment (the paper did the same).
-# These are the benchmark's settings (docs/RESULTS.md): the paper's values plus seven changes,
-# each measured to help: observations scaled to [-1, 1], hindsight relabelling ('final' +
-# 4 'future' copies per step), a linear lr decay, a regression of mu onto (achieved position,
-# excitation) pairs (hindsight_bc), a 128-wide mu, the OU sigma annealed to 0.02 over 50k
-# steps (paper: to 0.05 over the run), and mu trained through a forward model learned from
-# the same pairs (hindsight_model, on the pairs and the replay batch's targets, session 5).
-# The d_thres curriculum is available but
-# off (no consistent gain once hindsight was on). The paper's reference configuration is
-#   --set obs_normalize=false --set hindsight=false --set lr_end=0 --set hindsight_bc=0
-#   --set hindsight_model=0 --set 'hidden_mu=[32,32]' --set ou_sigma_end=0.05
-#   --set ou_anneal_steps=100000
-# The session-4 config (mu learned from Q and the regression only) is --set hindsight_model=0
-# (hindsight_model_batch then does nothing).
-# The session-3 config (faster, less precise) is
-#   --set hindsight_model=0 --set hindsight_bc=0 --set 'hidden_mu=[32,32]'
-#   --set ou_sigma_end=0.05 --set ou_anneal_steps=100000
-# Speed (session 6): the update runs in C++ (backward: cpp) and, in the in-process trainer,
-# on its own thread while the env steps (pipeline: true); --set backward=manual
-# --set pipeline=false is the same maths in Python: 691 against 1749 steps/s on point2d_6
-# (bench/bench_naf_speed.py, docs/RESULTS.md 5).
+# NAF agent hyper-parameters, shipped: ONE set for every environment (the paper did the same).
+# The paper's agent is config/agent_paper.yaml; docs/RESULTS.md has a table of what differs
+# and what each difference buys: observations scaled to [-1, 1], hindsight relabelling
+# ('final' + 4 'future' copies per step), a linear lr decay, a regression of mu onto
+# (achieved position, excitation) pairs (hindsight_bc), a 128-wide mu, a quieter late OU
+# noise, and mu trained through a forward model learned from the same pairs (hindsight_model).
+# The update runs in C++ (backward: cpp) and, in the in-process trainer, on its own thread
+# while the env steps (pipeline: true); backward: autograd is the same maths through autograd.
 # Read by `python -m naf_agent_node.train` and by the ROS agent node (naf_agent_node).
 # Sections are for reading only: they are flattened, so every key is unique across them.
 # Override from the command line: --set key=value (e.g. --set lr=0.001 --set hidden_mu=[64,64]).
@@ -26,15 +13,12 @@
 network:
   hidden_mu: [128, 128]     # mu(s): 2 hidden ReLU layers (paper: 32 wide; >2 layers did not
                             # converge). 128 wide: measured to help once hindsight_bc is on
-                            # (docs/RESULTS.md 2c); costs speed (--set 'hidden_mu=[32,32]')
+                            # (docs/RESULTS.md); costs speed (--set 'hidden_mu=[32,32]')
   hidden_v: [32, 32]        # V(s)
   hidden_l: [32, 32]        # L(s); V and L need the same number of layers (fused)
   mu_slope: 0.1             # m of the reduced-slope logistic 1/(1+exp(-m x)) on mu's output
-  l_input: s                # s (paper/NAF) | as (original code fed [a, s] to L)
-  v_output_relu: false      # original code's ReLU on V's output (V >= 0; rewards reach -1)
   l_diag: softplus          # softplus | exp : strictly positive diagonal of L (+ l_diag_eps)
   l_diag_eps: 1.0e-4
-  l_preact_clip: 0.0        # clamp L's raw outputs to [-c, c] (0 = off)
   obs_normalize: true       # map the observation box to [-1, 1] before the networks (targets
                             # are in m, |s| <= 0.05: unscaled, the nets barely see them)
 learning:
@@ -46,18 +30,10 @@ learning:
   gamma: 0.99               # (paper)
   batch_size: 32
   warmup_steps: 200
-  loss: mse                 # mse | huber
-  huber_delta: 1.0
-  grad_clip: 0.0            # max global gradient norm, 0 = off
-  updates_per_step: 1
-  policy_average: 0.0       # b > 0: greedy actions use mu of a Polyak average of the weights,
-                            # w_avg <- b_t w_avg + (1 - b_t) w per update, b_t = min(b, t/(t+5)):
-                            # about the last 20 % of the updates, at most 1/(1-b) of them
-                            # (0.99995: 20k). Exploration keeps the online mu. 0 = off
-  backward: cpp             # cpp: the hand-written gradients + Adam in C++ (ATen), GIL released;
-                            # built on first use (~15 s, tools/setup.sh does it), falls back to
-                            # manual with a warning where it cannot be built | manual: the same
-                            # in Python (~1.6x slower update) | autograd (reference, ~2x slower)
+  backward: cpp             # cpp: objective.py's gradients by hand + Adam in C++ (ATen), GIL
+                            # released; built on first use (tools/setup.sh does it), falls back
+                            # to autograd with a warning where it cannot be built | autograd:
+                            # the specification differentiated by autograd (slower)
 replay:                     # dual buffer: episode buffer -> back buffer at episode end
   hindsight: true           # store each step twice: as played, and relabelled with the point
                             # mass's end position as the target (a success: reward omega,
@@ -67,31 +43,23 @@ replay:                     # dual buffer: episode buffer -> back buffer at epis
   hindsight_bc: 1.0         # > 0: also regress mu onto (achieved position, action) pairs with
                             # this weight (behaviour cloning of hindsight 'final' labels, one
                             # pair per env step, a ring of buffer_capacity pairs). 0 = off
-  hindsight_bc_loss: mse    # mse: ||mu - a||^2 | bce: cross-entropy of mu's logistic output
-                            # with a as a soft label (does not stall where mu saturates)
   hindsight_model: 1000.0   # > 0: a forward model f(a) -> achieved observation is fitted to
                             # the same pairs, and mu is also trained to minimise
                             # ||f(mu(s)) - s||^2 with this weight (a 'distal teacher', Jordan &
                             # Rumelhart 1992): a landing error, blind to the redundant
-                            # directions in which the pair labels disagree. 0 = off. At 1000
-                            # this term dominates mu's gradient (docs/RESULTS.md 2d); the
+                            # directions in which the pair labels disagree; on the pairs' and
+                            # the replay batch's observations. 0 = off. At 1000
+                            # this term dominates mu's gradient (docs/RESULTS.md); the
                             # NAF-only figures are one --set away (hindsight_model=0)
   hidden_model: [128, 128]  # f's hidden ReLU layers
-  hindsight_model_batch: true   # the distal term also on the TD batch's observations (the
-                            # targets played, not only the positions reached): screens 0.87 /
-                            # 0.26 mm against 1.11 / 0.59 on point3d_8 / point2d_24
   buffer_capacity: 50000
   episode_buffer_capacity: 5000
-target:
-  target_update: episode    # episode (hard V' <- V at each episode end) | steps | soft
-  target_update_interval: 1000  # 'steps': gradient updates between hard copies
-  tau: 0.005                # 'soft'
 exploration:                # Ornstein-Uhlenbeck noise on mu's output, reset every episode
   ou_theta: 0.35
   ou_mu: 0.0
   ou_sigma_start: 0.35
   ou_sigma_end: 0.02        # paper 0.05; 0.02 over 50k steps measured better on all four envs
-  ou_anneal_steps: 50000    # (docs/RESULTS.md 2c): quieter late data = more consistent
+  ou_anneal_steps: 50000    # (docs/RESULTS.md): quieter late data = more consistent
                             # hindsight_bc pairs. Linear annealing over this many env steps
   ou_dt: 0.1
 curriculum:                 # d_thres curriculum (paper's discussion): the env applies it
@@ -111,6 +79,6 @@ run:
   flush_denormal: true      # the thread that runs updates computes with denormal floats
                             # (|x| < 1.2e-38) flushed to zero (torch.set_flush_denormal). Why:
                             # Adam's second moments of near-dead weights decay into denormals,
-                            # which x86 computes ~100x slower: the fused Adam step took 168
-                            # instead of ~20 us (docs/RESULTS.md 5). Per thread, whole thread
+                            # which x86 computes ~100x slower (the fused Adam step: ~170
+                            # instead of ~20 us, docs/RESULTS.md). Per thread, whole thread
   log_interval: 250

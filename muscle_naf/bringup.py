@@ -118,14 +118,11 @@ def check_args(args):
     except ConfigError as err:
         raise BringupError(str(err)) from None
     if args.checkpoint:
-        from muscle_naf.ros_common import load_checkpoint_with_fallback
-        from naf_agent_node.agent import CheckpointError
+        from naf_agent_node.checkpoints import CheckpointError, load_with_fallback, read_checkpoint
         try:
-            _, used, bad = load_checkpoint_with_fallback(
-                args.checkpoint, fallback=args.mode == 'train', read_only=True,
+            st, used, _ = load_with_fallback(
+                args.checkpoint, fallback=args.mode == 'train', load=read_checkpoint,
                 warn=lambda text: print(f'muscle_naf_bringup: warning: {text}'))
-            from naf_agent_node.agent import NAFAgent
-            st = NAFAgent.read_checkpoint(used)
         except CheckpointError as err:
             raise BringupError(str(err)) from None
         need(int(st['act_dim']) == layout.num_muscles,

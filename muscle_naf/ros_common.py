@@ -1,4 +1,5 @@
-"""Small pieces shared by the nodes: QoS profiles, parameter declaration, conversions.
+"""Small pieces shared by the nodes: QoS profiles, parameter declaration, conversions, the
+spin loop.
 
 ROS-specific on purpose (the cores stay rclpy-free); one place for each convention.
 """
@@ -107,64 +108,37 @@ class ThrottledCounter:
             self._logger.warning(f'{kind} (#{self.counts[kind]}): {detail}')
 
 
-# --- checkpoints (shared by the agent node and the bringup's pre-start validation) ----------
-PREVIOUS_CHECKPOINT = 'checkpoint_previous.pt'
-
-
-def checkpoint_candidates(path, fallback: bool) -> list:
-    """`path`, then (if fallback) the checkpoint_previous.pt next to it."""
-    import pathlib
-    first = pathlib.Path(path)
-    out = [first]
-    previous = first.parent / PREVIOUS_CHECKPOINT
-    if fallback and previous.resolve() != first.resolve():
-        out.append(previous)
-    return out
-
-
-def load_checkpoint_with_fallback(path, fallback: bool, warn=print, read_only: bool = False):
-    """Load a NAF checkpoint safely (torch.load(weights_only=True) inside NAFAgent); if it is
-    missing, truncated or corrupt and `fallback` is set, use checkpoint_previous.pt next to it.
-
-    Returns (agent or None if read_only, path used, [paths found bad]); raises
-    CheckpointError (one line, naming every file tried) when none is usable."""
-    from naf_agent_node.agent import CheckpointError, NAFAgent
-    bad, reasons = [], []
-    candidates = checkpoint_candidates(path, fallback)
-    for candidate in candidates:
-        if candidate is not candidates[0] and not candidate.is_file():
-            continue
-        try:
-            agent = None
-            if read_only:
-                NAFAgent.read_checkpoint(candidate)
-            else:
-                agent = NAFAgent.load(candidate)
-        except CheckpointError as err:
-            bad.append(candidate)
-            reasons.append(str(err))
-            continue
-        if bad:
-            warn(f'{reasons[0]}; using the previous good checkpoint {candidate}')
-        return agent, candidate, bad
-    raise CheckpointError('; '.join(reasons) + ('' if len(reasons) > 1 or not fallback
-                                                else f' (and no {PREVIOUS_CHECKPOINT} to fall back to)'))
-
-
-def rotate_checkpoint(latest, previous):
-    """Make `previous` the current `latest` (a hard link: `latest` never disappears)."""
-    import os
-    import pathlib
-    latest, previous = pathlib.Path(latest), pathlib.Path(previous)
-    if not latest.is_file():
-        return
-    tmp = previous.with_name(previous.name + '.link')
+def run_node(make_node, name: str, finished, errors: tuple = (ValueError,), spin_timeout=0.1):
+    """Create a node, spin it until finished(node) or SIGINT/SIGTERM, then node.shutdown()
+    (a final checkpoint, say) and exit: code 0, or 2 with one line for errors (bad
+    configuration). The signals only set a flag, checked between spins: an exception raised
+    inside the C++ EventsExecutor surfaces as a pybind11 RuntimeError (exit 1, traceback)."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.signals import SignalHandlerOptions
+    stop_requested = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, frame: stop_requested.append(signum))
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    node, code = None, 0
     try:
-        if tmp.exists():
-            tmp.unlink()
-        os.link(latest, tmp)
-        os.replace(tmp, previous)
-    except OSError:  # no hard links on this file system: a copy
-        import shutil
-        shutil.copyfile(latest, tmp)
-        os.replace(tmp, previous)
+        node = make_node()
+        executor = make_executor(node.executor_kind)
+        executor.add_node(node)
+        while rclpy.ok() and not finished(node) and not stop_requested:
+            executor.spin_once(timeout_sec=spin_timeout)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except errors as err:
+        print(f'{name}: {err}', flush=True)
+        code = 2
+    finally:
+        # A second SIGINT/SIGTERM (an impatient Ctrl-C, or one signal per thread from the
+        # bringup's parent-death signal) must not abort the shutdown.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        if node is not None:
+            node.shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    raise SystemExit(code)

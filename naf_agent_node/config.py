@@ -35,12 +35,8 @@ class AgentConfig:
     hidden_v: list[int] = field(default_factory=lambda: [32, 32])
     hidden_l: list[int] = field(default_factory=lambda: [32, 32])
     mu_slope: float = 0.1            # m in 1/(1+exp(-m x)), 0 < m
-    l_input: str = 's'               # 's' (paper / NAF) or 'as' (original code: [a, s])
-    v_output_relu: bool = False      # original code's ReLU on V's output (V >= 0)
     l_diag: str = 'softplus'         # 'softplus' or 'exp' for L's (strictly positive) diagonal
     l_diag_eps: float = 1e-4         # added to the diagonal
-    l_scale: float = 1.0             # L = l_scale * (network's L): prior scale of P = L L^T
-    l_preact_clip: float = 0.0       # clamp L's raw outputs to [-c, c] (0 = off): anti-explosion
     obs_normalize: bool = True       # map the observation box's bounds to [-1, 1] (unbounded
                                      # dims unchanged) before any network sees an observation
     # --- learning ---
@@ -51,29 +47,17 @@ class AgentConfig:
     gamma: float = 0.99
     batch_size: int = 32
     warmup_steps: int = 200
-    loss: str = 'mse'                # 'mse' or 'huber'
-    huber_delta: float = 1.0
-    grad_clip: float = 0.0           # max global grad norm (0 = off)
-    updates_per_step: int = 1        # gradient steps per env step (trainer)
-    policy_average: float = 0.0      # > 0: greedy actions use mu of an exponential moving
-                                     # average of the weights, w_avg <- b_t w_avg + (1 - b_t) w
-                                     # per update, b_t = min(b, t / (t + 5)) (Polyak averaging);
-                                     # exploration uses the online mu
     hindsight_bc: float = 0.0        # > 0: weight of a behaviour-cloning term on mu, fitted to
                                      # (achieved position, action) pairs (needs hindsight)
     hindsight_model: float = 0.0     # > 0: weight of a 'distal teacher' term on mu: a forward
                                      # model f(a) -> achieved observation is fitted to the same
-                                     # pairs, and mu is pulled to minimise ||f(mu(s)) - s||^2
-                                     # (a position error: blind to redundant directions)
+                                     # pairs, and mu is pulled to minimise ||f(mu(s)) - s||^2 on
+                                     # the pairs' and the replay batch's observations
     hidden_model: list[int] = field(default_factory=lambda: [128, 128])   # f's hidden layers
-    hindsight_model_batch: bool = False   # the distal term also on the TD batch's observations
-                                          # (the targets played, not only positions reached)
-    hindsight_bc_loss: str = 'mse'   # 'mse': ||mu - a||^2 | 'bce': cross-entropy of the logistic
-                                     # output with a as a soft label (no vanishing gradient
-                                     # where mu saturates at 0 or 1); same minimiser E[a | s]
-    backward: str = 'manual'         # 'manual' (hand-written gradients, fast), 'cpp' (the same
-                                     # in C++, GIL released; built on first use, falls back to
-                                     # 'manual' with a warning) or 'autograd' (reference)
+    backward: str = 'autograd'       # 'autograd': the objective's specification differentiated
+                                     # by autograd (reference) | 'cpp': the same gradients by
+                                     # hand in C++, GIL released (built on first use; falls
+                                     # back to 'autograd' with a warning)
     hindsight: bool = False          # also store each step relabelled with the achieved position
                                      # as the target (needs an env relabel(info) hook)
     hindsight_future: int = 0        # and k more copies per step, relabelled with positions P
@@ -81,10 +65,6 @@ class AgentConfig:
     # --- replay (dual buffer) ---
     buffer_capacity: int = 50000
     episode_buffer_capacity: int = 5000
-    # --- target network V' ---
-    target_update: str = 'episode'   # 'episode' (hard, at every episode end), 'steps', 'soft'
-    target_update_interval: int = 1000   # K gradient updates between hard copies ('steps')
-    tau: float = 0.005               # soft update rate ('soft')
     # --- exploration: Ornstein-Uhlenbeck on mu's output ---
     ou_theta: float = 0.35
     ou_mu: float = 0.0
@@ -103,8 +83,8 @@ class AgentConfig:
     checkpoint_interval: int = 10000            # env steps between periodic checkpoints
     checkpoint_buffer: bool = True              # store the back buffer in checkpoints
     pipeline: bool = False           # in-process trainer: start each update before the env step
-                                     # (update_begin/end; same results, runs on the other core
-                                     # with backward='cpp')
+                                     # (update_begin/end; same results; with backward='cpp' it
+                                     # runs on the other core meanwhile)
     num_threads: int = 1                        # torch.set_num_threads
     flush_denormal: bool = True                 # flush-to-zero CPU mode in the updating thread
     log_interval: int = 250                     # env steps between progress-bar refreshes
@@ -128,11 +108,8 @@ class AgentConfig:
              'hidden_v and hidden_l must have the same number of layers '
              '(V and L are fused layer by layer)')
         need(0 < self.mu_slope, 'mu_slope', 'must be > 0 (paper: 0 < m < 1)')
-        need(self.l_input in ('s', 'as'), 'l_input', "must be 's' or 'as'")
         need(self.l_diag in ('softplus', 'exp'), 'l_diag', "must be 'softplus' or 'exp'")
         need(self.l_diag_eps > 0, 'l_diag_eps', 'must be > 0 (strictly positive diagonal)')
-        need(self.l_scale > 0, 'l_scale', 'must be > 0')
-        need(self.l_preact_clip >= 0, 'l_preact_clip', 'must be >= 0')
         need(self.lr > 0, 'lr', 'must be > 0')
         need(self.lr_end >= 0, 'lr_end', 'must be >= 0 (0 = constant lr)')
         need(self.lr_decay_steps >= 1, 'lr_decay_steps', 'must be >= 1')
@@ -140,27 +117,16 @@ class AgentConfig:
         need(0 <= self.gamma < 1, 'gamma', 'must be in [0, 1)')
         need(self.batch_size >= 1, 'batch_size', 'must be >= 1')
         need(self.warmup_steps >= 0, 'warmup_steps', 'must be >= 0')
-        need(self.loss in ('mse', 'huber'), 'loss', "must be 'mse' or 'huber'")
-        need(self.huber_delta > 0, 'huber_delta', 'must be > 0')
-        need(self.grad_clip >= 0, 'grad_clip', 'must be >= 0 (0 = off)')
-        need(self.backward in ('manual', 'cpp', 'autograd'), 'backward',
-             "must be 'manual', 'cpp' or 'autograd'")
-        need(self.updates_per_step >= 0, 'updates_per_step', 'must be >= 0')
+        need(self.backward in ('cpp', 'autograd'), 'backward', "must be 'cpp' or 'autograd'")
         need(self.hindsight_future >= 0, 'hindsight_future', 'must be >= 0')
         need(self.hindsight_bc >= 0, 'hindsight_bc', 'must be >= 0 (0 = off)')
-        need(self.hindsight_bc_loss in ('mse', 'bce'), 'hindsight_bc_loss', "must be 'mse' or 'bce'")
         need(self.hindsight_model >= 0, 'hindsight_model', 'must be >= 0 (0 = off)')
         need(self.hindsight_model == 0 or self.hindsight, 'hindsight_model',
              'needs hindsight=true (the model is fitted to the hindsight pairs)')
         need(self.hindsight_bc == 0 or self.hindsight, 'hindsight_bc',
              'needs hindsight=true (the pairs come from the hindsight relabelling)')
-        need(0.0 <= self.policy_average < 1.0, 'policy_average', 'must be in [0, 1) (0 = off)')
         need(self.buffer_capacity >= self.batch_size, 'buffer_capacity', 'must be >= batch_size')
         need(self.episode_buffer_capacity >= 1, 'episode_buffer_capacity', 'must be >= 1')
-        need(self.target_update in ('episode', 'steps', 'soft'), 'target_update',
-             "must be 'episode', 'steps' or 'soft'")
-        need(self.target_update_interval >= 1, 'target_update_interval', 'must be >= 1')
-        need(0 < self.tau <= 1, 'tau', 'must be in (0, 1]')
         need(self.ou_theta >= 0, 'ou_theta', 'must be >= 0')
         need(self.ou_sigma_start >= 0, 'ou_sigma_start', 'must be >= 0')
         need(self.ou_sigma_end >= 0, 'ou_sigma_end', 'must be >= 0')
@@ -181,11 +147,43 @@ class AgentConfig:
 
     @classmethod
     def from_json(cls, text: str) -> 'AgentConfig':
+        """A config stored in a checkpoint. Keys of options this code no longer has are
+        accepted where they hold the behaviour this code implements (RETIRED), so that
+        checkpoints of the shipped configs keep loading; any other value is refused."""
         try:
             data = json.loads(text)
         except (TypeError, ValueError) as e:
             raise ConfigError(f'stored config is not JSON: {e}') from None
+        if isinstance(data, dict):
+            data = dict(data)
+            for key, ok in RETIRED.items():
+                if key in data and not ok(data.pop(key), data):
+                    raise ConfigError(f'stored config: it was trained with an option this code '
+                                      f'no longer has ({key}); load it with the version that '
+                                      f'wrote it')
+            if data.get('backward') == 'manual':      # the same maths as 'autograd'
+                data['backward'] = 'autograd'
         return config_from_dict(data, source='stored config')
+
+
+# Options removed from the code, and the values under which a stored config meant what the
+# code now does (docs/CHANGELOG.md).
+RETIRED = {
+    'l_input': lambda v, d: v == 's',
+    'v_output_relu': lambda v, d: v is False,
+    'l_scale': lambda v, d: v == 1.0,
+    'l_preact_clip': lambda v, d: v == 0.0,
+    'loss': lambda v, d: v == 'mse',
+    'huber_delta': lambda v, d: True,
+    'grad_clip': lambda v, d: v == 0.0,
+    'updates_per_step': lambda v, d: v == 1,
+    'policy_average': lambda v, d: v == 0.0,
+    'hindsight_bc_loss': lambda v, d: v == 'mse' or not d.get('hindsight_bc'),
+    'hindsight_model_batch': lambda v, d: v is True or not d.get('hindsight_model'),
+    'target_update': lambda v, d: v == 'episode',
+    'target_update_interval': lambda v, d: True,
+    'tau': lambda v, d: True,
+}
 
 
 FIELD_TYPES: dict[str, Any] = {f.name: f.type for f in dataclasses.fields(AgentConfig)}
@@ -256,6 +254,9 @@ def config_from_dict(data: dict, source: str = 'config', base: AgentConfig | Non
     flat = _flatten(data, source)
     values = dataclasses.asdict(base) if base is not None else {}
     for k, v in flat.items():
+        if k in RETIRED:
+            raise ConfigError(f'{source}: key {k!r} is no longer an option (removed: no shipped '
+                              f'or documented configuration used it; docs/CHANGELOG.md)')
         if k not in FIELD_TYPES:
             close = [n for n in FIELD_TYPES if n.split('_')[0] == k.split('_')[0]]
             hint = f' (did you mean one of: {", ".join(close)}?)' if close else ''
@@ -275,7 +276,7 @@ def parse_overrides(overrides: Iterable[str], base: AgentConfig) -> AgentConfig:
             v = yaml.safe_load(raw) if raw.strip() != '' else ''
         except yaml.YAMLError:
             v = raw
-        # a string field keeps the raw text (e.g. l_input=as)
+        # a string field keeps the raw text (e.g. l_diag=exp)
         if k in _HINTS and _HINTS[k] is str and not isinstance(v, str):
             v = raw.strip()
         data[k] = v

@@ -101,23 +101,14 @@ def evaluate_agent(agent, env, episodes: int = 500, seed: int = 10_000, keep_tra
 
 
 def _closest_reachable_fn(env):
-    """closest_reachable(point) for this env (muscle_sim_node.domain), or None."""
-    try:
-        from muscle_sim_node import domain  # type: ignore
-    except Exception:  # noqa: BLE001 - sim package absent or incomplete
-        return None
+    """closest_reachable(point) for a muscle_sim_node env (its motion domain), or None."""
     layout = getattr(env.unwrapped, 'layout', None)
     if layout is None:
         return None
-    domain_for = getattr(domain, 'domain_for', None)
-    if domain_for is not None:
-        dom = domain_for(layout)
-        return lambda p: np.asarray(dom.closest_reachable(np.asarray(p, dtype=np.float64)),
-                                    dtype=np.float64)
-    fn = getattr(domain, 'closest_reachable', None)
-    if fn is not None:
-        return lambda p: np.asarray(fn(layout, p), dtype=np.float64)
-    return None
+    from muscle_sim_node.domain import domain_for
+    dom = domain_for(layout)
+    return lambda p: np.asarray(dom.closest_reachable(np.asarray(p, dtype=np.float64)),
+                                dtype=np.float64)
 
 
 def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple = (1.2, 2.0),

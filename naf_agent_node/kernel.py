@@ -1,8 +1,8 @@
-"""The C++ update kernel (``backward: cpp``): build, load, bind to an agent. ROS-free.
+"""The C++ update kernel (``backward: cpp``): build, load, bind to an update state. ROS-free.
 
-``csrc/naf_update.cpp`` does one NAF update (TD target, forward, hand-written backward,
-non-finite guard, fused Adam, policy average) in ATen, with the GIL released. It is the
-``backward: manual`` maths op for op; ``test_naf_kernel.py`` checks it against autograd.
+``csrc/naf_update.cpp`` does one NAF update (TD target, forward, hand-written backward of
+``objective.py``'s terms, the non-finite guard, fused Adam) in ATen, with the GIL released;
+``test_naf_kernel.py`` checks it against the objective under autograd.
 
 It is compiled on first use with torch.utils.cpp_extension (g++ and ninja; about 15 s) into
 ``csrc/build/`` beside the source (gitignored; where that is not writable, and whenever
@@ -12,7 +12,7 @@ another checkout or another torch gets its own build, and concurrent processes s
 (torch locks the folder). Not in ``~/.cache``: a node must not write to its user's home.
 ``tools/setup.sh`` builds it once (``python -m naf_agent_node.kernel``). Where it cannot be
 built (no compiler), ``load()`` returns None with the reason, and the agent falls back to
-``backward: manual`` with a warning: the same maths, ~1.6x the update time.
+``backward: autograd`` with a warning: the same maths, slower.
 """
 from __future__ import annotations
 
@@ -22,8 +22,11 @@ import pathlib
 import shutil
 import sys
 import threading
+from dataclasses import dataclass
 
 import torch
+
+from .networks import tril_pairs
 
 SOURCE = pathlib.Path(__file__).resolve().with_name('csrc') / 'naf_update.cpp'
 
@@ -91,37 +94,51 @@ def failure() -> str | None:
     return _failure
 
 
-def bind(agent):
-    """An UpdateKernel on the agent's live tensors (parameters, Adam state, replay, target),
-    or None if the module cannot be built. Rebind after anything replaces those tensors
-    (NAFAgent._bind_optim_state does)."""
+@dataclass
+class UpdateState:
+    """Everything one update reads and writes, as the agent's live tensors (shared memory: the
+    kernel writes the parameters and Adam's state in place and reads the replay rings where
+    they are). The agent builds it (NAFAgent.update_state) and rebuilds it after anything
+    replaces those tensors (a checkpoint load)."""
+    options: dict               # obs_dim, act_dim, gamma, mu_slope, l_diag, l_diag_eps,
+                                # unit_bounds, hindsight_bc, hindsight_model, adam_eps, beta1,
+                                # beta2, num_threads, flush_denormal
+    params: list                # net.parameters() order (networks.NAFNet)
+    exp_avgs: list
+    exp_avg_sqs: list
+    step: torch.Tensor          # Adam's step count, shared by all parameters
+    layers: list                # [mu layers, vl layers, forward model layers]
+    masked_idx: list            # parameters whose gradients are block-masked, and their masks
+    masks: list
+    target_v: list              # the target net's V block: weights, then biases (views)
+    replay: torch.Tensor        # the back ring of transitions
+    pairs: torch.Tensor         # the back ring of (achieved observation, action) pairs
+    action_low: torch.Tensor    # the env's action box: a_unit = (a - low) / scale
+    action_scale: torch.Tensor
+
+
+def _tril_helpers(n: int) -> list:
+    """L's strictly-lower (row, col) indices and their one-hot maps to columns and rows: the
+    kernel forms L^T (a - mu) without forming L."""
+    rows, cols = tril_pairs(n)
+    k = len(rows)
+    scatter, rows_onehot = torch.zeros(k, n), torch.zeros(k, n)
+    if k:
+        scatter[torch.arange(k), cols] = 1.0
+        rows_onehot[torch.arange(k), rows] = 1.0
+    return [rows, cols, scatter, rows_onehot]
+
+
+def bind(state: UpdateState):
+    """An UpdateKernel on these tensors, or None if the module cannot be built."""
     mod = load()
     if mod is None:
         return None
-    c = agent.config
-    net = agent.net
-    opt = {
-        'obs_dim': agent.obs_dim, 'act_dim': agent.act_dim, 'gamma': c.gamma,
-        'mu_slope': c.mu_slope, 'loss': c.loss, 'huber_delta': c.huber_delta,
-        'l_diag': c.l_diag, 'l_diag_eps': c.l_diag_eps, 'l_scale': c.l_scale,
-        'l_preact_clip': c.l_preact_clip, 'v_output_relu': c.v_output_relu,
-        'unit_bounds': agent._unit_bounds, 'l_input_action': net.l_input_action,
-        'hindsight_bc': c.hindsight_bc, 'hindsight_bc_loss': c.hindsight_bc_loss,
-        'hindsight_model': c.hindsight_model, 'hindsight_model_batch': c.hindsight_model_batch,
-        'grad_clip': c.grad_clip, 'adam_eps': c.adam_eps, 'beta1': agent._betas[0],
-        'beta2': agent._betas[1], 'tau': c.tau, 'num_threads': c.num_threads,
-        'flush_denormal': c.flush_denormal,
-    }
-    layers = [len(net.mu_weights), len(net.vl_weights), len(net.model_weights)]
-    params = [p.detach() for p in agent._params]
-    tv_w, tv_b = agent._target_v_block()
-    helpers = [agent._rows, agent._cols, agent._scatter, agent._rows_onehot,
-               agent._low_t, agent._scale_t]
-    avg = [p.detach() for p in agent._avg_params]
-    soft = agent._target_params if c.target_update == 'soft' else []
-    return mod.UpdateKernel(opt, params, agent._exp_avgs, agent._exp_avg_sqs, agent._step,
-                            layers, agent._masked_idx, agent._masks, tv_w + tv_b,
-                            agent.buffer, agent.bc_buffer, helpers, avg, soft)
+    helpers = _tril_helpers(int(state.options['act_dim'])) + [state.action_low,
+                                                              state.action_scale]
+    return mod.UpdateKernel(state.options, state.params, state.exp_avgs, state.exp_avg_sqs,
+                            state.step, state.layers, state.masked_idx, state.masks,
+                            state.target_v, state.replay, state.pairs, helpers)
 
 
 def main(argv=None) -> int:
@@ -130,7 +147,7 @@ def main(argv=None) -> int:
     mod = load(verbose=verbose)
     if mod is None:
         print(f'naf update kernel: NOT available ({failure()}); agents with backward: cpp '
-              f'fall back to backward: manual', file=sys.stderr)
+              f'fall back to backward: autograd', file=sys.stderr)
         return 1
     print(f'naf update kernel: ready ({build_name()})')
     return 0

@@ -41,7 +41,7 @@ EPISODE_FIELDS = ['episode', 'total_steps', 'length', 'return', 'final_distance'
 
 
 class Trainer:
-    """Runs agent + env with one update per env step (``updates_per_step``); logs episodes."""
+    """Runs agent + env through an EpisodeDriver, one update per env step; logs episodes."""
 
     def __init__(self, agent, env, run_dir=None, seed: int = 0, progress: bool = True,
                  checkpoint_interval: int | None = None, env_label: str = ''):
@@ -84,6 +84,7 @@ class Trainer:
 
     def run(self, total_steps: int) -> dict:
         from .agent import NonFiniteError
+        from .episode import END, EpisodeDriver, StepReport
         agent, env = self.agent, self.env
         cfg = agent.config
         f, writer = self._csv()
@@ -95,70 +96,60 @@ class Trainer:
         first_seed = self.seed + 1_000_003 * agent.episodes   # resumed runs: new targets
         obs, info = env.reset(seed=first_seed)
         env.action_space.seed(first_seed)
-        ep_ret, ep_len, losses, qs = 0.0, 0, 0.0, 0.0
-        n_upd_ep = 0
+        losses, qs, n_upd_ep = 0.0, 0.0, 0
         next_ckpt = (agent.total_steps // self.ckpt_interval + 1) * self.ckpt_interval \
             if self.ckpt_interval else None
         t0 = time.perf_counter()
         last_bar = agent.total_steps
-        act, observe, update, step = agent.act, agent.observe, agent.update, env.step
-        ups = cfg.updates_per_step
-        # pipeline: the step's (first) update starts before the env step and runs on the C++
-        # kernel's thread meanwhile; same results as act, step, observe, update (see
+        # pipeline: the step's update starts before the env step and runs on the C++ kernel's
+        # thread meanwhile; same results as act, step, observe, update (see
         # NAFAgent.update_begin)
-        pipeline = cfg.pipeline and ups >= 1
-        begin, end = agent.update_begin, agent.update_end
-        relabel = getattr(env.unwrapped, 'relabel', None) if cfg.hindsight else None
-        if cfg.hindsight and not callable(relabel):
+        pipeline = cfg.pipeline
+        begin, end, update, step = agent.update_begin, agent.update_end, agent.update, env.step
+        hook = getattr(env.unwrapped, 'relabel', None) if cfg.hindsight else None
+        if cfg.hindsight and not callable(hook):
             raise ConfigError('hindsight=true needs an env with a relabel(info) method '
                               '(muscle_sim_node envs have one)')
-        from .hindsight import FutureRelabeller
-        future = FutureRelabeller(cfg.hindsight_future if relabel else 0, seed=self.seed)
-
-        def relabel_future(p, step, goal, prev):
-            return relabel({'point_mass': p, 'step': step}, goal, prev)
-        p_prev = info.get('point_mass')
+        self.driver = driver = EpisodeDriver(agent, mode='train', seed=self.seed)
+        if hook is not None:
+            def relabel(point_mass, step_index, goal=None, previous_point_mass=None):
+                return hook({'point_mass': point_mass, 'step': step_index}, goal,
+                            previous_point_mass)
+            driver.configure(0, relabel)
+        episode, k = 0, 0     # the driver's episode and step numbers
+        driver.record(0, StepReport(episode, 0, obs, info.get('point_mass')))
         status = 'done'
         try:
             while agent.total_steps < total_steps:
-                a = act(obs, True)
+                a = driver.act(0)
                 started = pipeline and begin(steps_ahead=1)
                 obs2, r, term, trunc, info = step(a)
-                observe(obs, a, r, obs2, term)
-                if relabel is not None:
-                    h_obs, h_r, h_term = relabel(info)
-                    agent.observe_relabelled(h_obs, a, h_r, h_obs, h_term)
-                    agent.observe_achieved(h_obs, a)
-                    future.add(a, p_prev, info['point_mass'], info['step'])
-                    p_prev = info['point_mass']
-                done = term or trunc
+                k += 1
+                success = info.get('success')
+                report = StepReport(episode, k, obs2, info.get('point_mass'), r, term, trunc,
+                                    float(info['distance']) if 'distance' in info else math.nan,
+                                    None if success is None else bool(success))
+                # the step, its hindsight copies and, at the episode's end, its 'future'
+                # copies (the episode buffer) and the next reset (the env) touch nothing the
+                # update reads: with the pipeline they run while it runs; end_episode (the
+                # back buffer, the target) waits for it
+                done = driver.record(0, report) == END
                 if done:
-                    # the episode's 'future' copies (its episode buffer) and the next reset (the
-                    # env) touch nothing the update reads: with the pipeline they run while it
-                    # runs; end_episode (the back buffer, the target) waits for it
-                    for h_obs, h_a, h_r, h_term in future.relabelled(relabel_future, agent.episodes):
-                        agent.observe_relabelled(h_obs, h_a, h_r, h_obs, h_term)
                     next_obs, next_info = env.reset()
-                for k in range(ups):
-                    st = end() if started and k == 0 else update()
-                    if st is not None:
-                        losses += st['loss']
-                        qs += st['q']
-                        n_upd_ep += 1
-                ep_ret += r
-                ep_len += 1
-                obs = obs2
+                st = end() if started else update()
+                if st is not None:
+                    losses += st['loss']
+                    qs += st['q']
+                    n_upd_ep += 1
                 if done:
-                    success = info.get('success')
-                    agent.end_episode(success=None if success is None else bool(success))
-                    dist = float(info['distance']) if 'distance' in info else float('nan')
-                    self.recent_dist.append(dist)
-                    if success is not None:
-                        self.recent_success.append(bool(success))
+                    ep = driver.end_episode(0)
+                    self.recent_dist.append(ep.final_distance)
+                    if ep.success is not None:
+                        self.recent_success.append(ep.success)
                     row = {'episode': agent.episodes, 'total_steps': agent.total_steps,
-                           'length': ep_len, 'return': round(float(ep_ret), 6),
-                           'final_distance': dist,
-                           'success': '' if success is None else int(bool(success)),
+                           'length': ep.steps, 'return': round(ep.total_reward, 6),
+                           'final_distance': ep.final_distance,
+                           'success': '' if ep.success is None else int(ep.success),
                            'threshold': agent.success_threshold if agent.success_threshold
                            is not None else self.env_threshold,
                            'sigma': round(agent.sigma(), 5),
@@ -170,9 +161,9 @@ class Trainer:
                     if writer is not None:
                         writer.writerow(row)
                     self._apply_threshold()   # applies from the next step on
-                    ep_ret, ep_len, losses, qs, n_upd_ep = 0.0, 0, 0.0, 0.0, 0
-                    obs, info = next_obs, next_info
-                    p_prev = info.get('point_mass')
+                    losses, qs, n_upd_ep = 0.0, 0.0, 0
+                    episode, k = episode + 1, 0
+                    driver.record(0, StepReport(episode, 0, next_obs, next_info.get('point_mass')))
                     if next_ckpt is not None and agent.total_steps >= next_ckpt:
                         self.checkpoint(f'checkpoints/step_{agent.total_steps:08d}.pt')
                         next_ckpt = (agent.total_steps // self.ckpt_interval + 1) * self.ckpt_interval
@@ -192,7 +183,7 @@ class Trainer:
             raise
         finally:
             self._settle_update()
-            agent.discard_episode()
+            driver.stop(0)
             if bar is not None:
                 bar.update(agent.total_steps - last_bar)
                 bar.set_postfix(self.postfix(), refresh=True)
@@ -262,7 +253,8 @@ def main(argv=None) -> int:
 
 def _run(args) -> int:
     import torch
-    from .agent import CheckpointError, NAFAgent, NonFiniteError
+    from .agent import NAFAgent, NonFiniteError
+    from .checkpoints import CheckpointError, read_checkpoint
     from .envutil import EnvError, env_dims, get_success_threshold, make_curriculum_env, make_env
     from .evaluation import evaluate_agent, out_of_domain_test, agent_policy
 
@@ -273,7 +265,7 @@ def _run(args) -> int:
     obs_dim, act_dim, _, _ = env_dims(eval_env)
     if args.resume:
         try:
-            st = NAFAgent.read_checkpoint(args.resume)
+            st = read_checkpoint(args.resume)
             from .config import AgentConfig
             cfg = AgentConfig.from_json(st['config_json'])
             if args.config:

@@ -1,4 +1,4 @@
-"""Issue 5: sim node(s) + agent node over real DDS, started by the bringup command."""
+"""Sim node(s) + agent node over real DDS, started by the bringup command."""
 import json
 import pathlib
 import signal
@@ -75,16 +75,16 @@ def test_node_stores_hindsight_copies_of_every_step(two_sim_run):
     at the episode's end come hindsight_future copies per step but the last (later positions
     as targets, scored by the paper's rule). Only finished episodes reach the back buffer,
     whole, in the order they ended (the CSV's order)."""
-    from naf_agent_node.agent import NAFAgent
+    from naf_agent_node.checkpoints import read_checkpoint
     from naf_agent_node.config import load_agent_config
     cfg = load_agent_config()
     assert cfg.hindsight
     k = cfg.hindsight_future
-    agent = NAFAgent.load(two_sim_run / 'checkpoint_final.pt')
-    rows = agent.buffer[:agent.buffer_size].numpy()
+    st = read_checkpoint(two_sim_run / 'checkpoint_final.pt')
+    rows = st['buffer'].numpy()    # the back buffer in the order rows were pushed (no wrap yet)
     lengths = [int(r[3]) for r in read_csv_rows(two_sim_run / 'episodes_train.csv')]
-    assert agent.buffer_size == sum(2 * s + k * (s - 1) for s in lengths)
-    d, n = agent.obs_dim, agent.act_dim
+    assert st['buffer_size'] == len(rows) == sum(2 * s + k * (s - 1) for s in lengths)
+    d, n = st['obs_dim'], st['act_dim']
     start = 0
     finals = []
     for s in lengths:
@@ -106,11 +106,11 @@ def test_node_stores_hindsight_copies_of_every_step(two_sim_run):
     # hindsight_bc: one (achieved position | excitation) pair per learned step, the 'final'
     # copy's, episode by episode in the same order
     if cfg.hindsight_bc > 0:
-        pairs = agent.bc_buffer[:agent.bc_size].numpy()
+        pairs = st['bc_buffer'].numpy()
         assert np.array_equal(pairs, np.concatenate(finals)[-len(pairs):])
-        assert agent.bc_size == min(sum(lengths), cfg.buffer_capacity)
+        assert len(pairs) == min(sum(lengths), cfg.buffer_capacity)
     else:
-        assert agent.bc_size == 0
+        assert 'bc_buffer' not in st
 
 
 def test_evaluate_mode_loads_checkpoint_and_reports(two_sim_run, tmp_path):
@@ -139,7 +139,7 @@ def test_bringup_ctrl_c_saves_a_checkpoint(tmp_path):
 
 
 def test_recorder_started_by_bringup_captures_the_real_agents_episodes(tmp_path):
-    """Issue 6 with the real nodes: each finished episode's bag holds its whole lock-step
+    """The recorder with the real nodes: each finished episode's bag holds its whole lock-step
     exchange (feedback for steps 0..N, N excitations, one summary)."""
     from rosbags.highlevel import AnyReader
     from muscle_naf.bag_common import build_typestore  # the stack's types, custom ones too

@@ -1,4 +1,4 @@
-"""Issue 7: faults survived by the running stack (real processes, real DDS, real files).
+"""Faults survived by the running stack (real processes, real DDS, real files).
 
 - the simulator SIGKILLed mid-training and restarted (its episode count starts at 0 again);
 - the agent SIGKILLed and resumed from its checkpoint, also from a truncated one;
@@ -90,9 +90,9 @@ def buffer_episodes(checkpoint, lengths):
     steps is 2 s + k (s - 1) rows: step, its relabelled copy, ..., then the k 'future' copies
     per step. Checks every block (all rows accounted for, the played steps share one target)
     and returns [(length, ends terminal)]."""
-    from naf_agent_node.agent import NAFAgent
+    from naf_agent_node.checkpoints import read_checkpoint
     from naf_agent_node.config import AgentConfig
-    st = NAFAgent.read_checkpoint(checkpoint)
+    st = read_checkpoint(checkpoint)
     cfg = AgentConfig.from_json(st['config_json'])
     rows = st['buffer'].numpy()
     assert st['buffer_size'] == len(rows)
@@ -342,7 +342,7 @@ def test_recorder_killed_in_a_bringup_run_is_restarted_and_finished_bags_stay_re
 
 
 def test_agent_killed_in_a_bringup_run_is_restarted_from_its_checkpoint(tmp_path):
-    from naf_agent_node.agent import NAFAgent
+    from naf_agent_node.checkpoints import read_checkpoint
     run = tmp_path / 'run'
     proc = subprocess.Popen([executable('muscle_naf_bringup'), 'train', '--env', 'point2d_6',
                              '--steps', '1200', '--eval-episodes', '0', '--run-dir', str(run),
@@ -356,7 +356,7 @@ def test_agent_killed_in_a_bringup_run_is_restarted_from_its_checkpoint(tmp_path
         assert len(agent) == 1
         import os
         os.kill(agent[0], signal.SIGKILL)
-        saved = NAFAgent.read_checkpoint(run / 'checkpoint_latest.pt')['counters']['total_steps']
+        saved = read_checkpoint(run / 'checkpoint_latest.pt')['counters']['total_steps']
         out, _ = proc.communicate(timeout=240)
     finally:
         if proc.poll() is None:

@@ -181,8 +181,8 @@ def test_random_agent_config_files_and_overrides_give_config_error_only(text, bl
 
 
 @FUZZ
-@given(key=st.sampled_from(['lr', 'hidden_mu', 'batch_size', 'loss', 'curriculum', 'gamma',
-                            'buffer_capacity', 'l_input', 'ou_sigma_start']),
+@given(key=st.sampled_from(['lr', 'hidden_mu', 'batch_size', 'l_diag', 'curriculum', 'gamma',
+                            'buffer_capacity', 'hidden_model', 'ou_sigma_start']),
        value=st.text(max_size=15) | st.sampled_from(['.nan', '-.inf', '1e400', '[1, -2]', '[]',
                                                      '{a: 1}', '0x10', '1_000', 'null']))
 def test_override_values_give_config_error_only(key, value):

@@ -1,8 +1,6 @@
 """NAF agent mechanics: target updates, dual buffer, OU schedule, streams, checkpoints, guards."""
-import dataclasses
 import json
 import os
-import pathlib
 import pickle
 import threading
 
@@ -10,7 +8,9 @@ import numpy as np
 import pytest
 import torch
 
+from naf_agent_node import kernel
 from naf_agent_node.agent import CheckpointError, NAFAgent, NonFiniteError
+from naf_agent_node.checkpoints import read_checkpoint
 from naf_agent_node.config import AgentConfig
 
 torch.set_num_threads(1)
@@ -22,6 +22,15 @@ def _target_params(ag):
 
 def _same(a, b):
     return all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+def _rows(ag):
+    """The back buffer's rows [s | a | r | not_done | s']."""
+    return ag.replay.back.data[:ag.replay.back.size]
+
+
+def _col_r(ag):
+    return ag.obs_dim + ag.act_dim
 
 
 def _fill(ag, steps, episode_len=10, seed=0, stream=0, learn=True):
@@ -56,27 +65,6 @@ def test_target_changes_exactly_at_episode_ends():
         before = after
 
 
-@pytest.mark.parametrize('mode', ['steps', 'soft'])
-def test_other_target_modes(mode):
-    ag = NAFAgent(3, 2, AgentConfig(warmup_steps=8, batch_size=4, target_update=mode,
-                                    target_update_interval=5, tau=0.5), seed=0)
-    _fill(ag, 10, episode_len=10, learn=False)
-    t0 = _target_params(ag)
-    rng = np.random.default_rng(0)
-    for i in range(5):
-        o = rng.uniform(-1, 1, 3)
-        ag.observe(o, ag.act(o, True), -1.0, o, False)
-        ag.update()
-        t1 = _target_params(ag)
-        if mode == 'steps':
-            assert _same(t0, t1) == ((ag.updates % 5) != 0)
-        else:
-            assert not _same(t0, t1)
-        t0 = t1
-    ag.end_episode()
-    assert _same(t0, _target_params(ag))      # no hard copy at episode end in these modes
-
-
 def test_back_buffer_never_holds_running_episode():
     ag = NAFAgent(3, 2, AgentConfig(warmup_steps=0, batch_size=2, buffer_capacity=64), seed=0)
     rng = np.random.default_rng(0)
@@ -85,20 +73,20 @@ def test_back_buffer_never_holds_running_episode():
         for t in range(int(rng.integers(3, 9))):
             o = rng.uniform(-1, 1, 3)
             ag.observe(o, ag.act(o, True), marker, o, False)
-            rows = ag.buffer[:ag.buffer_size]
-            assert not bool((rows[:, ag._col_r] == marker).any())
+            assert not bool((_rows(ag)[:, _col_r(ag)] == marker).any())
             ag.update()
         ag.end_episode()
-        rows = ag.buffer[:ag.buffer_size]
-        assert bool((rows[:, ag._col_r] == marker).any())
-    assert ag.buffer_size == 64                      # ring buffer wrapped
+        assert bool((_rows(ag)[:, _col_r(ag)] == marker).any())
+    assert ag.replay.back.size == 64                 # ring buffer wrapped
+    assert ag.updates > 0
     # discard_episode drops a partial episode
-    n0 = ag.buffer_size
+    n0 = ag.replay.back.size
     o = np.zeros(3)
     ag.observe(o, ag.act(o, True), 999.0, o, False)
     ag.discard_episode()
     ag.end_episode()
-    assert not bool((ag.buffer[:, ag._col_r] == 999.0).any()) and ag.buffer_size == n0
+    assert not bool((ag.replay.back.data[:, _col_r(ag)] == 999.0).any())
+    assert ag.replay.back.size == n0
 
 
 def test_streams_have_separate_episode_buffers_and_noise():
@@ -107,18 +95,21 @@ def test_streams_have_separate_episode_buffers_and_noise():
     for _ in range(5):
         ag.observe(o, ag.act(o, True, stream=0), 1.0, o, False, stream=0)
         ag.observe(o, ag.act(o, True, stream=1), 2.0, o, False, stream=1)
-    assert not np.allclose(ag.streams[0].noise, ag.streams[1].noise)
+    assert not np.allclose(ag.noise.states[0], ag.noise.states[1])
+    assert ag.replay.streams[0].transitions.length == ag.replay.streams[1].transitions.length == 5
     ag.end_episode(stream=1)
-    rows = ag.buffer[:ag.buffer_size]
-    assert ag.buffer_size == 5 and bool((rows[:, ag._col_r] == 2.0).all())
+    rows = _rows(ag)
+    assert ag.replay.back.size == 5 and bool((rows[:, _col_r(ag)] == 2.0).all())
     assert ag.episode_length(0) == 5 and ag.episode_length(1) == 0
-    assert np.all(ag.streams[1].noise == 0) and not np.all(ag.streams[0].noise == 0)
+    assert ag.replay.streams[1].transitions.length == 0
+    assert np.all(ag.noise.states[1] == 0) and not np.all(ag.noise.states[0] == 0)
     assert ag.total_steps == 10 and ag.episodes == 1
     # terminal flag stored as not_done = 0
     ag.observe(o, ag.act(o, True, stream=0), 5.0, o, True, stream=0)
     ag.end_episode(stream=0)
-    rows = ag.buffer[:ag.buffer_size]
-    assert rows[-1, ag._col_nd] == 0.0 and bool((rows[:-1, ag._col_nd] == 1.0).all())
+    rows, nd = _rows(ag), _col_r(ag) + 1
+    assert ag.replay.back.size == 11
+    assert rows[-1, nd] == 0.0 and bool((rows[:-1, nd] == 1.0).all())
 
 
 def test_ou_sigma_schedule_and_noise_off():
@@ -133,13 +124,13 @@ def test_ou_sigma_schedule_and_noise_off():
     o = np.ones(3) * 0.3
     a0 = ag.act(o, explore=False)
     assert np.array_equal(a0, ag.act(o, explore=False))
-    assert 0 not in ag.streams                       # greedy acting touches no noise state
+    assert 0 not in ag.noise.states                  # greedy acting touches no noise state
     # OU stationary spread ~ sigma * sqrt(dt / (1 - (1 - theta dt)^2))
     ag2 = NAFAgent(3, 1, AgentConfig(ou_sigma_start=0.05, ou_sigma_end=0.05))
     xs = []
     for _ in range(4000):
         ag2.act(o, explore=True)
-        xs.append(ag2.streams[0].noise[0])
+        xs.append(ag2.noise.states[0][0])
     c = ag2.config
     expect = 0.05 * np.sqrt(c.ou_dt / (1 - (1 - c.ou_theta * c.ou_dt) ** 2))
     assert np.std(xs[500:]) == pytest.approx(expect, rel=0.35)
@@ -158,8 +149,8 @@ def test_checkpoint_round_trip_identical_actions_and_counters(tmp_path):
     b = NAFAgent.load(path)
     assert (b.total_steps, b.episodes, b.updates) == (ag.total_steps, ag.episodes, ag.updates)
     assert b.success_threshold == ag.success_threshold == 0.01
-    assert b.buffer_size == ag.buffer_size and torch.equal(b.buffer[:b.buffer_size],
-                                                           ag.buffer[:ag.buffer_size])
+    assert b.replay.back.size == ag.replay.back.size > 0
+    assert b.replay.back.pos == ag.replay.back.pos and torch.equal(_rows(b), _rows(ag))
     for s in (0, 2):
         assert np.array_equal(ag.act(o, explore=False), b.act(o, explore=False))
         assert np.array_equal(ag.act(o, True, stream=s), b.act(o, True, stream=s))
@@ -171,7 +162,7 @@ def test_checkpoint_round_trip_identical_actions_and_counters(tmp_path):
     # load_state in place, and the shape check
     c = NAFAgent(3, 5, cfg, seed=99)
     c.load_state(path)
-    assert c.total_steps == ag.total_steps - 0 and np.array_equal(
+    assert c.total_steps == ag.total_steps and np.array_equal(
         c.act(o, False), NAFAgent.load(path).act(o, False))
     with pytest.raises(CheckpointError, match='act_dim'):
         NAFAgent(3, 6, cfg).load_state(path)
@@ -223,56 +214,85 @@ def test_malicious_and_foreign_checkpoints_refused(tmp_path):
         NAFAgent.load(tmp_path / 'missing.pt')
 
 
-DATA = pathlib.Path(__file__).parent / 'data'
+def test_checkpoint_of_another_version_is_refused_with_a_one_line_error(tmp_path):
+    """This code reads version 2 checkpoints only: any other version, older or newer, is
+    refused by name instead of being read as if it had this layout."""
+    ag = NAFAgent(3, 2, AgentConfig(warmup_steps=4, batch_size=4), seed=0)
+    _fill(ag, 8, episode_len=4)
+    assert NAFAgent.load(ag.save(tmp_path / 'v2.pt')).total_steps == 8
+    for version in (1, 3):
+        st = ag.state_dict()
+        st['version'] = version
+        path = tmp_path / f'v{version}.pt'
+        torch.save(st, path)
+        for load in (NAFAgent.load, NAFAgent(3, 2, ag.config).load_state, read_checkpoint):
+            with pytest.raises(CheckpointError) as e:
+                load(path)
+            msg = str(e.value)
+            assert f'version {version}' in msg and str(path) in msg and '\n' not in msg
 
 
-@pytest.mark.parametrize('name', ['fused_layout_s', 'fused_layout_as_avg'])
-def test_checkpoint_of_the_fused_layout_loads_exactly(name, tmp_path):
-    """Checkpoints up to 9911a5c (version 1) kept mu, V and L in one block-diagonal MLP.
-    test/data/make_fused_layout_checkpoints.py wrote these with that commit's code, with mu
-    on three probes before and after one more update; the split layout must reproduce both
-    (weights and Adam moments sliced, not re-learned) and re-save as version 2."""
-    exp = json.loads((DATA / 'fused_layout_expected.json').read_text())[name]
-    ag = NAFAgent.load(DATA / f'{name}.pt')
-    assert torch.load(DATA / f'{name}.pt', weights_only=True)['version'] == 1
-    probe = np.array(exp['probe'], np.float32)
-    np.testing.assert_allclose([ag.mu(p) for p in probe], exp['mu'], rtol=0, atol=1e-6)
-    assert ag.update() is not None
-    np.testing.assert_allclose([ag.mu(p) for p in probe], exp['mu_after_update'], rtol=0, atol=1e-7)
-    np.testing.assert_allclose([ag.mu(p, averaged=True) for p in probe],
-                               exp['greedy_after_update'], rtol=0, atol=1e-7)
-    np.testing.assert_allclose(ag.target_v(ag.normalize_obs(probe)), exp['target_v_after_update'],
-                               rtol=0, atol=1e-5)
-    again = NAFAgent.load(ag.save(tmp_path / 'v2.pt'))
-    assert torch.load(tmp_path / 'v2.pt', weights_only=True)['version'] == 2
-    assert _same(list(again.net.parameters()), list(ag.net.parameters()))
-    # a fused checkpoint into an agent of another shape: a clear error, not a crash
-    with pytest.raises(CheckpointError, match='does not fit'):
-        NAFAgent.load(DATA / f'{name}.pt', AgentConfig(**dict(exp['config'], hidden_mu=[8])))
+def _with_stored_config(ag, path, **extra):
+    """ag's checkpoint with keys added to its stored config."""
+    st = ag.state_dict()
+    data = json.loads(st['config_json'])
+    data.update(extra)
+    st['config_json'] = json.dumps(data)
+    torch.save(st, path)
+    return path
+
+
+def test_stored_config_with_retired_options_loads_only_at_the_implemented_values(tmp_path):
+    ag = NAFAgent(3, 2, AgentConfig(warmup_steps=4, batch_size=4), seed=0)
+    _fill(ag, 8, episode_len=4)
+    o = np.array([0.1, 0.2, -0.3])
+    ok = _with_stored_config(ag, tmp_path / 'ok.pt', target_update='episode', policy_average=0.0)
+    b = NAFAgent.load(ok)
+    assert b.config == ag.config and np.array_equal(b.act(o, False), ag.act(o, False))
+    bad = _with_stored_config(ag, tmp_path / 'bad.pt', target_update='episode',
+                              policy_average=0.5)
+    with pytest.raises(CheckpointError) as e:
+        NAFAgent.load(bad)
+    msg = str(e.value)
+    assert 'stored config unusable' in msg and 'policy_average' in msg and '\n' not in msg
+    # a config handed to load() replaces the stored one, whatever it holds
+    assert NAFAgent.load(bad, config=ag.config).total_steps == ag.total_steps
 
 
 def test_nan_guard_leaves_weights_intact(tmp_path):
     ag = NAFAgent(3, 4, AgentConfig(warmup_steps=10, batch_size=4), seed=0)
     _fill(ag, 30, episode_len=10)
     good = [p.detach().clone() for p in ag.net.parameters()]
-    opt_state = [t.clone() for t in ag._exp_avgs]
+    opt_state = [t.clone() for t in ag.optim.exp_avgs]
+    steps = ag.optim.step_count.clone()
     updates = ag.updates
+    assert updates > 0 and any(bool(t.abs().sum() > 0) for t in opt_state)
+
+    def unchanged(agent):
+        return (all(torch.equal(a, b) for a, b in zip(good, agent.net.parameters())) and
+                all(torch.equal(a, b) for a, b in zip(opt_state, agent.optim.exp_avgs)) and
+                torch.equal(steps, agent.optim.step_count))
     # inject a non-finite reward into the back buffer -> non-finite loss
-    ag.buffer[:ag.buffer_size, ag._col_r] = float('nan')
+    size = ag.replay.back.size
+    ag.replay.back.data[:size, _col_r(ag)] = float('nan')
     with pytest.raises(NonFiniteError, match='weights left unchanged'):
         ag.update()
-    assert ag.updates == updates
-    assert all(torch.equal(a, b) for a, b in zip(good, ag.net.parameters()))
-    assert all(torch.equal(a, b) for a, b in zip(opt_state, ag._exp_avgs))
+    assert ag.updates == updates and unchanged(ag)
     path = ag.save(tmp_path / 'after_nan.pt')
     b = NAFAgent.load(path)
     assert all(torch.equal(a, p) for a, p in zip(good, b.net.parameters()))
-    # an injected inf loss through the generic path
-    ag.buffer[:ag.buffer_size, ag._col_r] = 0.0
-    q = ag.q_terms(torch.zeros(2, 3), torch.zeros(2, 4))[0]
-    with pytest.raises(NonFiniteError):
-        ag._apply((q * float('inf')).mean(), q)
-    assert all(torch.equal(a, b) for a, b in zip(good, ag.net.parameters()))
+    ag.replay.back.data[:size, _col_r(ag)] = 0.0
+    # the optimiser's own guard: an inf loss, then a NaN gradient with a finite loss (zero
+    # gradients would still move the weights through Adam's momentum)
+    grads = [torch.zeros_like(p) for p in ag.net.parameters()]
+    with pytest.raises(NonFiniteError, match='loss=inf'):
+        ag.optim.step(grads, torch.tensor(float('inf')), torch.zeros(2), 0.01)
+    assert unchanged(ag)
+    grads[0][0, 0] = float('nan')
+    with pytest.raises(NonFiniteError, match='non-finite gradients=True'):
+        ag.optim.step(grads, torch.tensor(0.5), torch.zeros(2), 0.01)
+    assert unchanged(ag)
+    assert ag.update() is not None and not unchanged(ag)      # and it learns again
     # a non-finite action is refused too
     with torch.no_grad():
         ag.net.mu_weights[-1][:, 0] = float('nan')
@@ -282,7 +302,7 @@ def test_nan_guard_leaves_weights_intact(tmp_path):
 
 @pytest.mark.parametrize('flush', [True, False])
 def test_flush_denormal_is_set_in_the_thread_that_updates(flush):
-    """Denormal Adam moments made the fused Adam step ~8x slower (config/agent.yaml). The CPU
+    """Denormal Adam moments make the fused Adam step ~8x slower (config/agent.yaml). The CPU
     mode is per thread (a new thread inherits its creator's), so it is set by update()."""
     seen = {}
 
@@ -330,29 +350,28 @@ def test_observation_scaling_maps_the_box_to_unit_range_and_survives_checkpoints
     assert np.allclose(ag.normalize_obs([0.0, 0.05, 0.0]), [0.0, 0.5, 0.0])
     # the networks see the scaled observation: mu(raw) == mu of an unscaled twin at scaled obs
     twin = NAFAgent(3, 2, AgentConfig(obs_normalize=False), seed=0, obs_low=lo, obs_high=hi)
-    twin.net.load_state_dict(ag.net.state_dict())
-    twin._refresh_views()
+    twin.net.load_state_dict(ag.net.state_dict())     # in place: mu's numpy views follow
     raw = np.array([0.03, -0.07, 0.2])
     assert np.allclose(ag.mu(raw), twin.mu(ag.normalize_obs(raw)))
     assert np.allclose(twin.normalize_obs(raw), raw)          # obs_normalize=False: identity
     # replay rows hold scaled observations
     ag.observe(raw, [0.5, 0.5], 1.0, 2 * raw, False)
     ag.end_episode()
-    assert np.allclose(ag.buffer[0, :3].numpy(), ag.normalize_obs(raw))
-    assert np.allclose(ag.buffer[0, -3:].numpy(), ag.normalize_obs(2 * raw))
+    assert not np.allclose(ag.normalize_obs(raw), raw)
+    assert np.allclose(ag.replay.back.np[0, :3], ag.normalize_obs(raw))
+    assert np.allclose(ag.replay.back.np[0, -3:], ag.normalize_obs(2 * raw))
     # the checkpoint keeps the scaling the networks were trained with, even if the config
     # handed to load() says otherwise
     path = ag.save(tmp_path / 'ck.pt')
     for cfg in (None, AgentConfig(obs_normalize=False)):
         b = NAFAgent.load(path, config=cfg)
         assert np.array_equal(b.mu(raw), ag.mu(raw))
-    # a checkpoint from before scaling existed (no scaling keys) loads as identity
+    # missing or malformed scaling is refused with a clear error
     st = torch.load(path, weights_only=True)
-    for k in ('obs_centre', 'obs_inv_half', 'obs_low', 'obs_high'):
-        st.pop(k)
-    torch.save(st, tmp_path / 'old.pt')
-    assert np.allclose(NAFAgent.load(tmp_path / 'old.pt').normalize_obs(raw), raw)
-    # malformed scaling is refused with a clear error
+    for k in ('obs_centre', 'obs_inv_half'):
+        torch.save({x: v for x, v in st.items() if x != k}, tmp_path / 'missing.pt')
+        with pytest.raises(CheckpointError, match='observation scaling'):
+            NAFAgent.load(tmp_path / 'missing.pt')
     st['obs_centre'] = torch.zeros(3)
     st['obs_inv_half'] = torch.tensor([1.0, float('nan'), 1.0])
     torch.save(st, tmp_path / 'bad.pt')
@@ -377,14 +396,15 @@ def test_relabelled_rows_follow_the_episode_but_are_not_env_steps():
     for _ in range(3):
         ag.observe(o, [0.2, 0.3], -1.0, o, False)
         ag.observe_relabelled(2 * o, [0.2, 0.3], 5.0, 2 * o, True)
-    assert ag.total_steps == 3 and ag.episode_length() == 3 and ag.buffer_size == 0
+    assert ag.total_steps == 3 and ag.episode_length() == 3 and ag.replay.back.size == 0
+    assert ag.replay.streams[0].transitions.length == 6
     ag.discard_episode()                      # a lost episode takes its relabelled rows along
-    assert ag.episode_length() == 0 and ag.buffer_size == 0
+    assert ag.episode_length() == 0 and ag.replay.back.size == 0
     ag.observe(o, [0.2, 0.3], -1.0, o, False)
     ag.observe_relabelled(2 * o, [0.2, 0.3], 5.0, 2 * o, True)
     ag.end_episode()
-    assert ag.buffer_size == 2 and ag.total_steps == 4
-    rows = ag.buffer[:2].numpy()
+    assert ag.replay.back.size == 2 and ag.total_steps == 4
+    rows = _rows(ag).numpy()
     assert rows[1, 5] == 5.0 and rows[1, 6] == 0.0          # reward omega, terminal
     assert np.allclose(rows[1, :3], 2 * o)
 
@@ -411,42 +431,6 @@ def test_future_relabeller_uses_later_positions_only():
     assert seen == seen_first                            # deterministic per (seed, episode)
 
 
-def test_policy_average_is_the_polyak_average_of_the_weights_and_survives_checkpoints(tmp_path):
-    beta = 0.9
-    cfg = AgentConfig(warmup_steps=20, batch_size=8, policy_average=beta)
-    ag = NAFAgent(3, 4, cfg, seed=2)
-    _fill(ag, 40, episode_len=20)                         # past warm-up
-    o = np.array([0.2, -0.1, 0.4])
-    # the rate warms up as t / (t + 5), capped by beta
-    assert ag.average_rate(0) == 0.0 and ag.average_rate(20) == 0.8
-    assert ag.average_rate(10_000) == beta
-    # one update, checked against the formula w_avg <- b_t w_avg + (1 - b_t) w
-    avg0 = [p.detach().clone() for p in ag.avg.parameters()]
-    ag.observe(o, ag.act(o, True), -1.0, o, False)
-    b_t = ag.average_rate(ag.updates + 1)
-    assert ag.update() is not None
-    for a0, a1, w in zip(avg0, ag.avg.parameters(), ag.net.parameters()):
-        torch.testing.assert_close(a1, b_t * a0 + (1 - b_t) * w.detach(), rtol=1e-6, atol=1e-7)
-    for m, w in zip(ag.avg.param_masks(), ag.avg.parameters()):   # V, L still separate
-        assert m is None or not bool((w[m == 0] != 0).any())
-    # greedy actions come from the average, exploration from the online network
-    assert np.allclose(ag.act(o, explore=False), ag.mu(o, averaged=True), atol=1e-6)
-    assert not np.allclose(ag.mu(o, averaged=True), ag.mu(o), atol=1e-6)
-    off = NAFAgent(3, 4, AgentConfig(warmup_steps=20, batch_size=8), seed=2)
-    _fill(off, 40, episode_len=20)
-    assert off.avg is None and np.array_equal(off.mu(o, averaged=True), off.mu(o))
-    # checkpoints keep the average; one saved without it starts the average from its weights
-    path = ag.save(tmp_path / 'avg.pt')
-    b = NAFAgent.load(path)
-    assert np.array_equal(b.act(o, explore=False), ag.act(o, explore=False))
-    plain = off.save(tmp_path / 'plain.pt')
-    c = NAFAgent(3, 4, cfg, seed=7)
-    c.load_state(plain)
-    assert np.allclose(c.act(o, explore=False), off.act(o, explore=False), atol=1e-6)
-    with pytest.raises(Exception, match='policy_average'):
-        AgentConfig(policy_average=1.0).validate()
-
-
 def test_hindsight_bc_pairs_follow_the_dual_buffer_and_pull_mu_onto_them(tmp_path):
     # hindsight_bc: (achieved position, action) pairs are staged per stream like the replay,
     # reach the pair buffer only at episode end, are dropped with a discarded episode, are
@@ -461,14 +445,15 @@ def test_hindsight_bc_pairs_follow_the_dual_buffer_and_pull_mu_onto_them(tmp_pat
         for _ in range(3):
             ag.observe(reached, label, 5.0, reached, False, stream=ep % 2)
             ag.observe_achieved(reached, label, stream=ep % 2)
-            assert ag.bc_size == 3 * ep                      # running episode: not sampled
+            assert ag.replay.back_pairs.size == 3 * ep       # running episode: not sampled
+        assert ag.replay.streams[ep % 2].pairs.length == 3
         ag.end_episode(stream=ep % 2)
-        assert ag.bc_size == 3 * (ep + 1)
-    assert np.allclose(ag.bc_buffer[0].numpy(), [0.5, -0.5, 0.75, 0.0, 1.0])
+        assert ag.replay.back_pairs.size == 3 * (ep + 1)
+    assert np.allclose(ag.replay.back_pairs.np[0], [0.5, -0.5, 0.75, 0.0, 1.0])
     ag.observe_achieved(reached, label)
     ag.discard_episode()
     ag.end_episode()
-    assert ag.bc_size == 12
+    assert ag.replay.back_pairs.size == 12
     # the pairs are sampled by update(): mu at the reached observation moves to the label
     before = np.abs(ag.mu(reached) - label).sum()
     for _ in range(300):
@@ -477,15 +462,61 @@ def test_hindsight_bc_pairs_follow_the_dual_buffer_and_pull_mu_onto_them(tmp_pat
     assert after < 0.5 * before, (before, after)
     # checkpoint round trip, and an agent without the term neither stores nor needs pairs
     b = NAFAgent.load(ag.save(tmp_path / 'bc.pt'))
-    assert b.bc_size == ag.bc_size and torch.equal(b.bc_buffer[:b.bc_size],
-                                                   ag.bc_buffer[:ag.bc_size])
+    pairs = ag.replay.back_pairs
+    assert b.replay.back_pairs.size == pairs.size and torch.equal(
+        b.replay.back_pairs.data[:pairs.size], pairs.data[:pairs.size])
     assert ag.update() == b.update()
     off = NAFAgent(2, 3, AgentConfig(hindsight=True), seed=0)
     off.observe_achieved(reached, label)
     off.end_episode()
-    assert off.bc_size == 0 and 'bc_buffer' not in off.state_dict(include_buffer=True)
+    assert off.replay.back_pairs.size == 0
+    assert 'bc_buffer' not in off.state_dict(include_buffer=True)
     off.load_state(tmp_path / 'bc.pt')                     # pairs ignored, not an error
-    assert off.bc_size == 0
+    assert off.replay.back_pairs.size == 0
+
+
+_G = np.array([[0.06, -0.06, 0.0], [0.03, 0.03, -0.06]])
+_C = np.array([0.0, 0.01])
+
+
+def _plant(a):
+    """A linear plant: the position s = G a + c an excitation a reaches."""
+    return _G @ a + _C
+
+
+@pytest.mark.parametrize('backward', ['autograd', 'cpp'])
+def test_updates_before_the_pair_ring_holds_a_batch_leave_the_forward_model_alone(backward):
+    """The pair ring fills at episode ends, and the ROS node can start updating before it
+    holds a batch: such updates fit no model (and report no model_loss); once it holds one,
+    they do."""
+    if backward == 'cpp' and kernel.load() is None:
+        pytest.skip(f'the C++ update kernel is not available: {kernel.failure()}')
+    cfg = AgentConfig(warmup_steps=0, batch_size=16, hindsight=True, hindsight_model=10.0,
+                      hidden_model=[8, 8], backward=backward)
+    ag = NAFAgent(2, 3, cfg, seed=0, obs_low=[-0.1, -0.1], obs_high=[0.1, 0.1])
+    assert (ag._kernel is not None) == (backward == 'cpp')
+    rng = np.random.default_rng(0)
+
+    def episode(pairs):
+        for i in range(20):
+            a = rng.uniform(0.2, 0.8, 3)
+            ag.observe(_plant(a), a, 5.0, _plant(a), True)
+            if i < pairs:
+                ag.observe_achieved(_plant(a), a)
+        ag.end_episode()
+
+    def weights(ws):
+        return [w.detach().clone() for w in ws]
+    episode(pairs=10)
+    assert ag.replay.back_pairs.size == 10 < cfg.batch_size
+    model0, mu0 = weights(ag.net.model_weights), weights(ag.net.mu_weights)
+    out = ag.update()
+    assert out is not None and 'model_loss' not in out
+    assert _same(model0, list(ag.net.model_weights))
+    assert not _same(mu0, list(ag.net.mu_weights))
+    episode(pairs=10)
+    out = ag.update()
+    assert np.isfinite(out['model_loss']) and not _same(model0, list(ag.net.model_weights))
 
 
 def test_hindsight_model_learns_the_forward_map_and_steers_mu_through_it(tmp_path):
@@ -494,36 +525,20 @@ def test_hindsight_model_learns_the_forward_map_and_steers_mu_through_it(tmp_pat
     # linear plant s = G a + c in which a has a redundant direction (3 actions, 2 coordinates):
     # no single label exists, only the position error counts. No behaviour cloning here.
     rng = np.random.default_rng(0)
-    G = np.array([[0.06, -0.06, 0.0], [0.03, 0.03, -0.06]])
-    c = np.array([0.0, 0.01])
-
-    def plant(a):
-        return G @ a + c
-
     cfg = AgentConfig(warmup_steps=0, batch_size=16, buffer_capacity=4000, hindsight=True,
                       hindsight_model=10.0, hidden_model=[32, 32], lr=0.003, lr_end=0.0)
     ag = NAFAgent(2, 3, cfg, seed=0, obs_low=[-0.1, -0.1], obs_high=[0.1, 0.1])
     assert ag.net.model_weights[0].shape == (3, 32) and ag.net.model_weights[-1].shape == (32, 2)
-    # updates before the pair ring holds a batch (it fills at episode ends; the ROS node can
-    # start updating first): the model stands still, both backward paths
-    for backward in ('manual', 'autograd'):
-        early = NAFAgent(2, 3, dataclasses.replace(cfg, backward=backward), seed=0)
-        for _ in range(20):
-            early.observe(plant(np.full(3, 0.5)), np.full(3, 0.5), 5.0, plant(np.full(3, 0.5)), True)
-        early.end_episode()
-        model0 = [w.detach().clone() for w in early.net.model_weights]
-        assert early.bc_size == 0 and 'model_loss' not in early.update()
-        assert _same(model0, list(early.net.model_weights))
     for ep in range(100):
         for _ in range(20):
             a = rng.uniform(0.2, 0.8, 3)
-            ag.observe(plant(a), a, 5.0, plant(a), True)
-            ag.observe_achieved(plant(a), a)
+            ag.observe(_plant(a), a, 5.0, _plant(a), True)
+            ag.observe_achieved(_plant(a), a)
         ag.end_episode()
-    targets = [plant(rng.uniform(0.3, 0.7, 3)) for _ in range(50)]
+    targets = [_plant(rng.uniform(0.3, 0.7, 3)) for _ in range(50)]
 
     def plant_error():   # m, of the real plant under mu
-        return float(np.mean([np.linalg.norm(plant(ag.mu(t)) - t) for t in targets]))
+        return float(np.mean([np.linalg.norm(_plant(ag.mu(t)) - t) for t in targets]))
 
     before = plant_error()
     fits = [ag.update()['model_loss'] for _ in range(1500)]

@@ -1,16 +1,19 @@
-"""The C++ update kernel (backward='cpp', naf_agent_node/csrc/naf_update.cpp): its gradients
-against autograd, its updates against the Python path, the pipelined trainer against the
-sequential one, the in-flight guards, the non-finite guard, checkpoints and the fallback.
+"""The C++ update kernel (backward='cpp', naf_agent_node/csrc/naf_update.cpp) against the
+objective's specification (objective.py, under autograd): its gradients, its updates, the
+pipelined trainer against the sequential one, the in-flight guards, the non-finite guard,
+checkpoints and the fallback.
 
 The kernel is built on first use (g++ is part of this machine kind; tools/setup.sh installs
 ninja and builds it). If it cannot be built these tests fail with the reason: the shipped
 config relies on it.
 """
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
-from naf_agent_node import kernel
+from naf_agent_node import kernel, objective
 from naf_agent_node.agent import NAFAgent, NonFiniteError
 from naf_agent_node.config import AgentConfig, load_agent_config
 
@@ -22,93 +25,88 @@ def built():
     assert kernel.load() is not None, f'the C++ update kernel did not build: {kernel.failure()}'
 
 
-def _filled(n, d=3, rows=200, pairs=100, seed=2, low=0.0, high=1.0, **kw):
-    """A cpp agent whose replay and pair ring hold random rows (actions in [low, high])."""
-    ag = NAFAgent(d, n, AgentConfig(backward='cpp', hindsight=True, warmup_steps=0, **kw), seed=seed,
-                  action_low=low, action_high=high)
-    assert ag._kernel is not None
+def _filled(n, d=3, rows=200, pairs=100, seed=2, low=0.0, high=1.0, backward='cpp', **kw):
+    """An agent whose replay and pair ring hold random rows (actions in [low, high])."""
+    ag = NAFAgent(d, n, AgentConfig(backward=backward, hindsight=True, warmup_steps=0, **kw),
+                  seed=seed, action_low=low, action_high=high)
+    assert (ag._kernel is not None) == (backward == 'cpp')
     g = np.random.default_rng(0)
-    r = np.zeros((rows, ag._w), np.float32)
+    r = np.zeros((rows, ag.replay.width), np.float32)
     r[:, :d] = g.uniform(-1, 1, (rows, d))
     r[:, d:d + n] = g.uniform(low, high, (rows, n))
     r[:, d + n] = g.normal(size=rows) * 3
     r[:, d + n + 1] = g.random(rows) > 0.1
     r[:, d + n + 2:] = g.uniform(-1, 1, (rows, d))
-    ag._push(r)
-    if ag._pairs_on:
-        ag._push_bc(g.uniform(0, 1, (pairs, d + n)).astype(np.float32))
+    ag.replay.back.push(r)
+    if ag.replay.pairs_on:
+        ag.replay.back_pairs.push(g.uniform(0, 1, (pairs, d + n)).astype(np.float32))
     return ag
 
 
-def _pair_kw(with_bc):
-    return dict(hindsight_bc=0.0 if with_bc == 'model' else 0.7,
-                hindsight_bc_loss='bce' if with_bc and 'bce' in with_bc else 'mse',
-                hindsight_model=1.3 if with_bc and 'model' in with_bc else 0.0,
-                hindsight_model_batch=with_bc == 'model+batch', hidden_model=[8, 16])
+PAIRS = {'none': {}, 'bc': dict(hindsight_bc=0.7),
+         'model': dict(hindsight_model=1.3, hidden_model=[8, 16]),
+         'bc+model': dict(hindsight_bc=0.7, hindsight_model=1.3, hidden_model=[8, 16])}
 
 
-@pytest.mark.parametrize('kw', [dict(), dict(l_input='as', l_diag='exp'), dict(v_output_relu=True),
-                                dict(loss='huber', huber_delta=0.3), dict(l_preact_clip=0.05),
-                                dict(l_scale=7.0, l_diag='exp'),
+@pytest.mark.parametrize('kw', [dict(), dict(l_diag='exp'),
                                 dict(hidden_mu=[8, 16], hidden_v=[16, 8], hidden_l=[12, 20])])
 @pytest.mark.parametrize('n', [1, 6])
-@pytest.mark.parametrize('with_bc', [False, 'mse', 'bce', 'model', 'bce+model', 'model+batch'])
-def test_kernel_gradients_match_autograd(kw, n, with_bc):
-    # non-unit action bounds on half the cases (the kernel rescales a as the Python path does)
+@pytest.mark.parametrize('pairs', list(PAIRS))
+@pytest.mark.parametrize('with_pair_batch', [True, False])
+def test_kernel_gradients_match_the_specification(kw, n, pairs, with_pair_batch):
+    # non-unit action bounds on half the cases (both rescale a to the unit box)
     low, high = (0.0, 1.0) if n == 1 else (-0.5, 2.0)
-    ag = _filled(n, low=low, high=high, **kw, **(_pair_kw(with_bc) if with_bc else {}))
-    d = ag.obs_dim
+    ag = _filled(n, low=low, high=high, **kw, **PAIRS[pairs])
     idx = np.arange(0, 64, 2)
-    bc_idx = np.arange(5, 29) if with_bc else None
+    pair_idx = np.arange(5, 29) if with_pair_batch and pairs != 'none' else None
     grads, loss_k, q_k, fit_k = ag._kernel.gradients(
-        torch.from_numpy(idx), None if bc_idx is None else torch.from_numpy(bc_idx))
-    # the reference: autograd on the same rows, TD target from the target net (numpy)
-    b = ag._buf_np[idx]
-    y = torch.from_numpy(b[:, d + n] + np.float32(ag.config.gamma) * b[:, d + n + 1]
-                         * ag.target_v(b[:, d + n + 2:]))
-    s, a = torch.from_numpy(b[:, :d]), torch.from_numpy(b[:, d:d + n])
-    q, _, _, _ = ag.q_terms(s, a)
-    if ag.config.loss == 'mse':
-        loss = torch.nn.functional.mse_loss(q, y)
-    else:
-        loss = torch.nn.functional.huber_loss(q, y, delta=ag.config.huber_delta)
-    total = loss + ag._pair_loss(torch.from_numpy(ag._bc_np[bc_idx]), s) if with_bc else loss
-    for p in ag.net.parameters():
-        p.grad = None
-    total.backward()
-    assert torch.allclose(loss_k, loss.detach(), rtol=1e-5, atol=1e-6)
-    assert torch.allclose(q_k, q.detach(), rtol=1e-5, atol=1e-5)
-    assert (fit_k is not None) == bool(with_bc and 'model' in with_bc)
+        torch.from_numpy(idx), None if pair_idx is None else torch.from_numpy(pair_idx))
+    batch = ag.replay.back.data[torch.from_numpy(idx)]
+    pair_rows = None if pair_idx is None else ag.replay.back_pairs.data[torch.from_numpy(pair_idx)]
+    ref = objective.losses(ag.net, ag.target, batch, pair_rows, ag.config, ag._low_t, ag._scale_t)
     params = list(ag.net.parameters())
+    ref_grads = torch.autograd.grad(ref.total, params, allow_unused=True)
+    assert torch.allclose(loss_k, ref.td.detach(), rtol=1e-5, atol=1e-6)
+    assert torch.allclose(q_k, ref.q.detach(), rtol=1e-5, atol=1e-5)
+    assert (fit_k is not None) == (ref.model_fit is not None) == \
+        ('model' in pairs and pair_idx is not None)
+    if fit_k is not None:
+        assert torch.allclose(fit_k, ref.model_fit.detach(), rtol=1e-5, atol=1e-7)
     assert len(grads) == len(params)
-    for gk, p in zip(grads, params):
-        ref = torch.zeros_like(p) if p.grad is None else p.grad
+    masks = ag.net.param_masks()
+    for gk, g, p, m in zip(grads, ref_grads, params, masks):
+        g = torch.zeros_like(p) if g is None else g
+        if m is not None:       # the kernel's raw gradients: the optimiser masks both alike
+            gk, g = gk * m, g * m
         assert gk.shape == p.shape
-        assert torch.allclose(gk, ref, rtol=1e-4, atol=1e-6), (gk - ref).abs().max()
+        assert torch.allclose(gk, g, rtol=1e-4, atol=1e-6), (gk - g).abs().max()
 
 
-@pytest.mark.parametrize('extra', [dict(), dict(policy_average=0.9, grad_clip=0.5),
-                                   dict(target_update='soft', tau=0.05),
-                                   dict(target_update='steps', target_update_interval=7)])
-def test_kernel_updates_track_the_python_path(tmp_path, extra):
-    """The same agent stepped 40 times by the kernel and by backward='manual': same stats
-    and weights up to float rounding (different op order in a few places)."""
-    ref = _filled(6, low=-0.5, high=2.0, **_pair_kw('model+batch'), **extra)
+@pytest.mark.parametrize('pairs', ['none', 'bc+model'])
+def test_kernel_updates_track_the_specification(tmp_path, pairs):
+    """The same agent stepped 40 times by the kernel and by backward='autograd': the same
+    stats and weights up to float rounding. The two order some ops differently, and Adam
+    turns rounding in near-zero gradients into steps of up to lr, so the weights are held to
+    a few lr-sized steps (a wrong gradient drifts by ~40 lr = 0.4)."""
+    ref = _filled(6, low=-0.5, high=2.0, **PAIRS[pairs])
     ref.save(tmp_path / 'start.pt')
     cfg = AgentConfig.from_json(ref.config.to_json())
     ak = NAFAgent.load(tmp_path / 'start.pt', cfg)
-    am = NAFAgent.load(tmp_path / 'start.pt', AgentConfig(**{**cfg.__dict__, 'backward': 'manual'}))
-    assert ak._kernel is not None and am._kernel is None
-    for _ in range(40):
-        sk, sm = ak.update(), am.update()
-        assert sk.keys() == sm.keys()
-        for k in sk:
-            assert sk[k] == pytest.approx(sm[k], rel=1e-3, abs=1e-5), k
-    assert ak.updates == am.updates == 40
-    for net in ('net', 'target') + (('avg',) if extra.get('policy_average') else ()):
-        for pk, pm in zip(getattr(ak, net).parameters(), getattr(am, net).parameters()):
-            assert torch.allclose(pk, pm, atol=1e-4), (net, (pk - pm).abs().max())
-    assert float(ak._step) == float(am._step) == 40
+    aa = NAFAgent.load(tmp_path / 'start.pt', dataclasses.replace(cfg, backward='autograd'))
+    assert ak._kernel is not None and aa._kernel is None
+    for k in range(40):
+        sk, sa = ak.update(), aa.update()
+        assert sk.keys() == sa.keys()
+        for key in sk:
+            assert sk[key] == pytest.approx(sa[key], rel=1e-3, abs=1e-5), (k, key)
+        if k % 10 == 9:
+            ak.hard_update_target()
+            aa.hard_update_target()
+    assert ak.updates == aa.updates == 40
+    for net in ('net', 'target'):
+        for pk, pa in zip(getattr(ak, net).parameters(), getattr(aa, net).parameters()):
+            assert torch.allclose(pk, pa, atol=0.005), (net, (pk - pa).abs().max())
+    assert float(ak.optim.step_count) == float(aa.optim.step_count) == 40
 
 
 def _train(pipeline: bool, steps: int):
@@ -157,17 +155,9 @@ def test_update_in_flight_guards():
         call()
         assert ag._pending[0] == 'done' and ag.updates == before + 1
         assert set(ag.update_end()) >= {'loss', 'q'}
-    # a settle that ends on a target copy (target_update='steps') settles only once
-    steps = _filled(6, target_update='steps', target_update_interval=1)
-    assert steps.update_begin()
-    steps.act(np.zeros(3), True)
-    assert steps._pending[0] == 'done' and steps.updates == 1
-    assert steps.update_end() is not None
-    for p, q in zip(steps.target.parameters(), steps.net.parameters()):
-        assert torch.equal(p, q)
     # not ready (warm-up): nothing starts; steps_ahead counts the step being taken
     fresh = NAFAgent(3, 6, AgentConfig(backward='cpp', warmup_steps=10))
-    fresh._push(np.zeros((40, fresh._w), np.float32))
+    fresh.replay.back.push(np.zeros((40, fresh.replay.width), np.float32))
     fresh.total_steps = 9
     assert not fresh.update_begin()
     assert fresh.update_begin(steps_ahead=1)
@@ -177,25 +167,25 @@ def test_update_in_flight_guards():
 def test_an_episode_buffer_spilling_mid_update_waits_for_it():
     """A running episode longer than the episode buffer spills into the back buffer, which
     the in-flight update reads: the spill waits for the update."""
-    ag = _filled(6, episode_buffer_capacity=8, **_pair_kw('mse'))
-    size = ag.buffer_size
+    ag = _filled(6, episode_buffer_capacity=8, **PAIRS['bc'])
+    size = ag.replay.back.size
     assert ag.update_begin()
     for k in range(8):                                   # fills the episode buffer
         ag.observe(np.zeros(3), np.full(6, 0.5), -1.0, np.zeros(3), False)
         ag.observe_achieved(np.zeros(3), np.full(6, 0.5))
-    assert ag._pending[0] == 'kernel' and ag.buffer_size == size
+    assert ag._pending[0] == 'kernel' and ag.replay.back.size == size
     ag.observe(np.zeros(3), np.full(6, 0.5), -1.0, np.zeros(3), False)   # spills
-    assert ag._pending[0] == 'done' and ag.buffer_size == size + 4
+    assert ag._pending[0] == 'done' and ag.replay.back.size == size + 4
     assert set(ag.update_end()) >= {'loss', 'q'}
 
 
 def test_kernel_refuses_a_non_finite_update_and_leaves_the_weights_alone():
-    ag = _filled(6, **_pair_kw('model+batch'))
+    ag = _filled(6, **PAIRS['bc+model'])
     ag.update()
     with torch.no_grad():
         ag.net.vl_weights[0][0, 0] = float('nan')
     before = [p.detach().clone() for p in ag.net.parameters()]
-    step = float(ag._step)
+    step = float(ag.optim.step_count)
     def settled_by_act():   # act waits for the update; update_end() raises its error
         ag.update_begin()
         ag.act(np.zeros(3), True)
@@ -207,11 +197,11 @@ def test_kernel_refuses_a_non_finite_update_and_leaves_the_weights_alone():
         assert ag._pending is None
         for p, q in zip(ag.net.parameters(), before):
             assert torch.equal(p.isnan(), q.isnan()) and torch.equal(p.nan_to_num(), q.nan_to_num())
-        assert float(ag._step) == step and ag.updates == 1
+        assert float(ag.optim.step_count) == step and ag.updates == 1
 
 
 def test_checkpoint_round_trip_rebinds_the_kernel(tmp_path):
-    ag = _filled(6, **_pair_kw('model+batch'))
+    ag = _filled(6, **PAIRS['bc+model'])
     for _ in range(5):
         ag.update()
     ag.save(tmp_path / 'c.pt')
@@ -224,13 +214,14 @@ def test_checkpoint_round_trip_rebinds_the_kernel(tmp_path):
         assert torch.equal(p, q)
 
 
-def test_without_a_compiler_the_agent_falls_back_to_manual_with_a_warning(monkeypatch):
+def test_without_a_compiler_the_agent_falls_back_to_autograd_with_a_warning(monkeypatch):
     monkeypatch.setattr(kernel, 'load', lambda verbose=False: None)
     monkeypatch.setattr(kernel, 'failure', lambda: 'RuntimeError: no c++ compiler (test)')
-    with pytest.warns(RuntimeWarning, match='no c.. compiler .test.*manual'):
+    with pytest.warns(RuntimeWarning, match='no c.. compiler .test.*autograd'):
         ag = NAFAgent(3, 6, AgentConfig(backward='cpp', warmup_steps=0))
     assert ag._kernel is None
-    ag._push(np.random.default_rng(0).uniform(-1, 1, (64, ag._w)).astype(np.float32))
+    ag.replay.back.push(np.random.default_rng(0).uniform(-1, 1, (64, ag.replay.width))
+                        .astype(np.float32))
     assert ag.update_begin() and ag._pending[0] == 'done'
     assert set(ag.update_end()) >= {'loss', 'q'} and ag.updates == 1
 

@@ -1,4 +1,4 @@
-"""Issue 5: the simulation node and the agent node over real DDS, as separate processes."""
+"""The simulation node and the agent node over real DDS, as separate processes."""
 import json
 import math
 import signal

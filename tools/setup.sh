@@ -25,9 +25,9 @@ if [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
   echo "$WANT" > "$STAMP"
 fi
 
-# The C++ update kernel (backward: cpp): built once into torch's extension cache (~20 s;
-# later runs find it). Without a compiler the agent falls back to backward: manual.
-"$VPY" -m naf_agent_node.kernel || echo "[setup] warning: the C++ update kernel could not be built (see above); training uses the slower Python update"
+# The C++ update kernel (backward: cpp): built once beside its source (~20 s; later runs
+# find it). Without a compiler the agent falls back to backward: autograd (the same maths).
+"$VPY" -m naf_agent_node.kernel || echo "[setup] warning: the C++ update kernel could not be built (see above); training uses the slower autograd update"
 
 # Build with the venv as the only underlay: colcon, CMake and rosidl all come from it.
 export PATH="$ROOT/.venv/bin:$PATH"

@@ -1,7 +1,6 @@
-// One NAF gradient update in C++ (ATen): the same maths, op for op, as NAFAgent.update()
-// with backward='manual' (naf_agent_node/agent.py: _manual_grads, _model_grads, _mlp,
-// _mlp_grads, _apply_grads), which stays the readable reference; test_naf_kernel.py checks
-// this file against autograd and against the Python path.
+// One NAF gradient update in C++ (ATen): the gradients of naf_agent_node/objective.py (the
+// readable specification) computed by hand, the non-finite guard and the fused Adam step of
+// optimiser.py; test_naf_kernel.py checks it against the specification under autograd.
 //
 // Why it exists: an update is ~450 small torch ops; from Python each costs ~3-6 us of
 // interpreter and argument parsing, under the GIL. Here each costs ~1 us of dispatch, and the
@@ -80,37 +79,26 @@ class UpdateKernel {
  public:
   // params: mu's weights, mu's biases, vl's weights, vl's biases, model's weights, biases
   // (net.parameters() order; layer counts in layers = {mu, vl, model}); target_v: the target
-  // net's V block (weights then biases, views); avg / soft_target: lerp partners (may be empty)
+  // net's V block (weights then biases, views). See kernel.UpdateState.
   UpdateKernel(const py::dict& opt, TL params, TL exp_avgs, TL exp_avg_sqs, Tensor step,
                std::vector<int64_t> layers, std::vector<int64_t> masked_idx, TL masks,
-               TL target_v, Tensor buffer, Tensor bc_buffer, TL helpers, TL avg, TL soft_target)
+               TL target_v, Tensor buffer, Tensor bc_buffer, TL helpers)
       : params_(std::move(params)), exp_avgs_(std::move(exp_avgs)),
         exp_avg_sqs_(std::move(exp_avg_sqs)), step_(std::move(step)),
         masked_idx_(std::move(masked_idx)), masks_(std::move(masks)),
-        buffer_(std::move(buffer)), bc_buffer_(std::move(bc_buffer)), avg_(std::move(avg)),
-        soft_target_(std::move(soft_target)) {
+        buffer_(std::move(buffer)), bc_buffer_(std::move(bc_buffer)) {
     d_ = get<int64_t>(opt, "obs_dim");
     n_ = get<int64_t>(opt, "act_dim");
     gamma_ = get<double>(opt, "gamma");
     mu_slope_ = get<double>(opt, "mu_slope");
-    huber_ = get<std::string>(opt, "loss") == "huber";
-    huber_delta_ = get<double>(opt, "huber_delta");
     softplus_ = get<std::string>(opt, "l_diag") == "softplus";
     l_diag_eps_ = get<double>(opt, "l_diag_eps");
-    l_scale_ = get<double>(opt, "l_scale");
-    l_preact_clip_ = get<double>(opt, "l_preact_clip");
-    v_output_relu_ = get<bool>(opt, "v_output_relu");
     unit_bounds_ = get<bool>(opt, "unit_bounds");
-    l_input_action_ = get<bool>(opt, "l_input_action");
     hindsight_bc_ = get<double>(opt, "hindsight_bc");
-    bc_bce_ = get<std::string>(opt, "hindsight_bc_loss") == "bce";
     hindsight_model_ = get<double>(opt, "hindsight_model");
-    model_batch_ = get<bool>(opt, "hindsight_model_batch");
-    grad_clip_ = get<double>(opt, "grad_clip");
     adam_eps_ = get<double>(opt, "adam_eps");
     beta1_ = get<double>(opt, "beta1");
     beta2_ = get<double>(opt, "beta2");
-    tau_ = get<double>(opt, "tau");
     num_threads_ = get<int64_t>(opt, "num_threads");
     flush_denormal_ = get<bool>(opt, "flush_denormal");
     if (layers.size() != 3) throw std::invalid_argument("naf kernel: layers = {mu, vl, model}");
@@ -142,15 +130,14 @@ class UpdateKernel {
   }
 
   // One update on the replay rows idx (and the pair rows bc_idx, if any). Returns
-  // {TD loss, mean q, non-finite flag, grad norm (nan without grad_clip), forward model's fit
-  // (nan without it), 1 if Adam stepped}. Nothing is changed when the flag is set.
-  std::vector<double> update(const Tensor& idx, const std::optional<Tensor>& bc_idx, double lr,
-                             double avg_rate) {
+  // {TD loss, mean q, non-finite flag, forward model's fit (nan without it)}. Nothing is
+  // changed when the flag is set or the loss or q is not finite.
+  std::vector<double> update(const Tensor& idx, const std::optional<Tensor>& bc_idx, double lr) {
     c10::AutoGradMode no_grad(false);
     TL grads;
     Tensor loss, q, model_fit;
     gradients_(idx, bc_idx, grads, loss, q, model_fit);
-    return apply_grads_(grads, loss, q, model_fit, lr, avg_rate);
+    return apply_grads_(grads, loss, q, model_fit, lr);
   }
 
   // The loss gradients alone (parameters() order), the TD loss, q and the forward model's fit
@@ -174,11 +161,11 @@ class UpdateKernel {
   // ~60 us each way here (the woken thread is first scheduled on the waker's core). Between
   // updates the worker spins for up to kSpin, then sleeps on the condition variable (a
   // trainer that stops, checkpoints or evaluates does not keep a core busy).
-  void start(const Tensor& idx, const std::optional<Tensor>& bc_idx, double lr, double avg_rate) {
+  void start(const Tensor& idx, const std::optional<Tensor>& bc_idx, double lr) {
     if (state_.load(std::memory_order_acquire) != kIdle)
       throw std::runtime_error("naf kernel: an update is already in flight");
     if (!worker_.joinable()) worker_ = std::thread([this] { loop_(); });
-    job_ = Job{idx, bc_idx, lr, avg_rate};
+    job_ = Job{idx, bc_idx, lr};
     state_.store(kPosted, std::memory_order_release);
     std::lock_guard<std::mutex> lk(mu_);  // wake the worker if it went to sleep
     if (sleeping_) cv_.notify_one();
@@ -210,7 +197,7 @@ class UpdateKernel {
   struct Job {
     Tensor idx;
     std::optional<Tensor> bc_idx;
-    double lr, avg_rate;
+    double lr;
   };
   enum : int { kIdle = 0, kPosted = 1, kDone = 2 };
   static constexpr auto kSpin = std::chrono::milliseconds(2);
@@ -224,7 +211,7 @@ class UpdateKernel {
   }
 
   void loop_() {
-    // per-thread CPU state, as NAFAgent.update() sets it for Python threads
+    // per-thread CPU state, as the agent sets it for the Python threads that update
     at::set_num_threads(static_cast<int>(num_threads_));
     if (flush_denormal_) at::globalContext().setFlushDenormal(true);
     while (true) {
@@ -247,7 +234,7 @@ class UpdateKernel {
       std::vector<double> r;
       std::exception_ptr err;
       try {
-        r = update(job_->idx, job_->bc_idx, job_->lr, job_->avg_rate);
+        r = update(job_->idx, job_->bc_idx, job_->lr);
       } catch (...) {
         err = std::current_exception();
       }
@@ -257,7 +244,7 @@ class UpdateKernel {
     }
   }
 
-  // The update's forward and hand-written backward (agent.py _manual_grads): gradients in
+  // The update's forward and hand-written backward (objective.py's terms): gradients in
   // parameters() order, the TD loss, q, the forward model's fit (undefined without pairs).
   void gradients_(const Tensor& idx, const std::optional<Tensor>& bc_idx, TL& grads, Tensor& loss,
                   Tensor& q, Tensor& model_fit) {
@@ -267,7 +254,6 @@ class UpdateKernel {
     Tensor a = b.narrow(1, d, n);
     // TD target y = r + gamma * not_done * V'(s'), on the target net's V block
     Tensor vt = mlp(b.narrow(1, d + n + 2, d), tv_w_, tv_b_, nullptr).select(1, 0);
-    if (v_output_relu_) vt = at::relu(vt);
     Tensor y = b.select(1, d + n) + b.select(1, d + n + 1) * vt * gamma_;
     const int64_t bsz = s.size(0);
     std::optional<Tensor> bc;
@@ -276,7 +262,7 @@ class UpdateKernel {
     // ---- forward: mu on the batch (+ the pair rows), V | L on the batch
     TL hm, hv;
     Tensor out_mu = mlp(bc ? at::cat({s, bc->narrow(1, 0, d)}, 0) : s, mu_w_, mu_b_, &hm);
-    Tensor out_vl = mlp(l_input_action_ ? at::cat({s, a}, 1) : s, vl_w_, vl_b_, &hv);
+    Tensor out_vl = mlp(s, vl_w_, vl_b_, &hv);
     // ---- head: Q = V - 1/2 ||L^T (a - mu)||^2
     Tensor mu_all = at::sigmoid(out_mu * mu_slope_);
     Tensor dmu_dz_all = at::addcmul(mu_all, mu_all, mu_all, -1.0).mul_(mu_slope_);
@@ -287,8 +273,7 @@ class UpdateKernel {
     }
     Tensor v = out_vl.select(1, 0);
     Tensor raw = out_vl.narrow(1, 1, out_vl.size(1) - 1);
-    Tensor raw_c = l_preact_clip_ > 0 ? raw.clamp(-l_preact_clip_, l_preact_clip_) : raw;
-    Tensor dpre = raw_c.narrow(1, 0, n);
+    Tensor dpre = raw.narrow(1, 0, n);
     Tensor diag, ddiag;
     if (softplus_) {
       diag = at::softplus(dpre);
@@ -298,32 +283,20 @@ class UpdateKernel {
       ddiag = at::exp(dpre);
       diag = ddiag + l_diag_eps_;
     }
-    if (l_scale_ != 1.0) {
-      diag = diag * l_scale_;
-      ddiag = ddiag * l_scale_;
-    }
     if (!unit_bounds_) a = (a - low_) / scale_;
     Tensor dl = a - mu;
     Tensor off, gi, yv;
     if (n > 1) {
-      off = raw_c.narrow(1, n, raw_c.size(1) - n);
-      if (l_scale_ != 1.0) off = off * l_scale_;
+      off = raw.narrow(1, n, raw.size(1) - n);
       gi = dl.index_select(1, rows_);
       yv = at::addmm(dl * diag, gi * off, scatter_);
     } else {
       yv = dl * diag;
     }
-    if (v_output_relu_) v = at::relu(v);
     q = at::add(v, yv.square().sum(1), -0.5);
     Tensor e = q - y;
-    Tensor dq;
-    if (!huber_) {
-      loss = at::dot(e, e) / static_cast<double>(bsz);
-      dq = e * (2.0 / bsz);
-    } else {
-      loss = at::huber_loss(q, y, at::Reduction::Mean, huber_delta_);
-      dq = e.clamp(-huber_delta_, huber_delta_) / static_cast<double>(bsz);
-    }
+    loss = at::dot(e, e) / static_cast<double>(bsz);
+    Tensor dq = e * (2.0 / bsz);
     // ---- head backward
     Tensor dyv = yv * dq.unsqueeze(1);  // = -dLoss/dyv
     Tensor d_dl, d_off;
@@ -337,15 +310,8 @@ class UpdateKernel {
     Tensor d_dpre = (dyv * dl).mul_(ddiag).neg_();
     Tensor d_mu_pre = d_dl * dmu_dz;
     Tensor dv = dq.unsqueeze(1);
-    if (v_output_relu_) dv = dv * (v > 0).unsqueeze(1);
-    if (n > 1) {
-      if (l_scale_ != 1.0) d_off.mul_(-l_scale_); else d_off.neg_();
-    }
+    if (n > 1) d_off.neg_();
     Tensor dout_vl = n > 1 ? at::cat({dv, d_dpre, d_off}, 1) : at::cat({dv, d_dpre}, 1);
-    if (l_preact_clip_ > 0) {
-      Tensor tail = dout_vl.narrow(1, 1, dout_vl.size(1) - 1);
-      tail.mul_(raw.abs() <= l_preact_clip_);
-    }
     Tensor dout_mu = d_mu_pre;
     TL model_grads = f_zero_;  // no pair batch yet: the forward model stands still
     if (bc) {  // the pair rows (mu only): hindsight_bc, hindsight_model
@@ -354,16 +320,13 @@ class UpdateKernel {
       Tensor s_bc = bc->narrow(1, 0, d), a_bc = bc->narrow(1, d, n);
       Tensor dmu_dz_bc = dmu_dz_all.narrow(0, bsz, nb);
       Tensor d_bc;
-      if (hindsight_bc_ > 0) {
+      if (hindsight_bc_ > 0) {  // d/dz of hindsight_bc * mean ||mu - a||^2
         d_bc = mu_bc - a_bc;
-        if (bc_bce_) d_bc.mul_(hindsight_bc_ * mu_slope_ / nb);
-        else d_bc.mul_(dmu_dz_bc).mul_(2.0 * hindsight_bc_ / nb);
+        d_bc.mul_(dmu_dz_bc).mul_(2.0 * hindsight_bc_ / nb);
       }
-      if (hindsight_model_ > 0) {
-        TL mus = model_batch_ ? TL{mu_bc, mu} : TL{mu_bc};
-        TL targets = model_batch_ ? TL{s_bc, s} : TL{s_bc};
-        Tensor d_mu = model_grads_(a_bc, s_bc, mus, targets, model_grads, model_fit);
-        if (model_batch_) d_mu_pre.add_(d_mu.narrow(0, nb, d_mu.size(0) - nb).mul_(dmu_dz));
+      if (hindsight_model_ > 0) {  // the distal teacher on the pairs' mu and the batch's
+        Tensor d_mu = model_grads_(a_bc, s_bc, TL{mu_bc, mu}, TL{s_bc, s}, model_grads, model_fit);
+        d_mu_pre.add_(d_mu.narrow(0, nb, d_mu.size(0) - nb).mul_(dmu_dz));
         Tensor d_mu_model = d_mu.narrow(0, 0, nb).mul_(dmu_dz_bc);
         d_bc = d_bc.defined() ? d_bc.add_(d_mu_model) : d_mu_model;
       }
@@ -407,28 +370,20 @@ class UpdateKernel {
   }
 
   std::vector<double> apply_grads_(TL& grads, const Tensor& loss, const Tensor& q,
-                                   const Tensor& model_fit, double lr, double avg_rate) {
+                                   const Tensor& model_fit, double lr) {
     const double nan = std::numeric_limits<double>::quiet_NaN();
     for (size_t k = 0; k < masked_idx_.size(); ++k) grads[masked_idx_[k]].mul_(masks_[k]);
     found_.zero_();
     at::_amp_foreach_non_finite_check_and_unscale_(grads, found_, one_);
     TL vals{loss.reshape({1}), q.mean().reshape({1}), found_};
-    if (grad_clip_ > 0) vals.push_back(at::linalg_vector_norm(at::stack(at::_foreach_norm(grads))).reshape({1}));
     if (model_fit.defined()) vals.push_back(model_fit.reshape({1}));
     Tensor host = at::cat(vals).to(at::kDouble);  // the update's one host read
     const double* h = host.data_ptr<double>();
-    std::vector<double> out{h[0], h[1], h[2], nan, nan, 0.0};
-    size_t k = 3;
-    if (grad_clip_ > 0) out[3] = h[k++];
-    if (model_fit.defined()) out[4] = h[k++];
+    std::vector<double> out{h[0], h[1], h[2], model_fit.defined() ? h[3] : nan};
     if (out[2] != 0 || !std::isfinite(out[0]) || !std::isfinite(out[1])) return out;
-    if (grad_clip_ > 0 && out[3] > grad_clip_) at::_foreach_mul_(grads, grad_clip_ / (out[3] + 1e-6));
     step_.add_(1);
     at::_fused_adam_(params_, grads, exp_avgs_, exp_avg_sqs_, {}, steps_, lr, beta1_, beta2_, 0.0,
                      adam_eps_, false, false);
-    if (!avg_.empty()) at::_foreach_lerp_(avg_, params_, 1.0 - avg_rate);
-    if (!soft_target_.empty()) at::_foreach_lerp_(soft_target_, params_, tau_);
-    out[5] = 1.0;
     return out;
   }
 
@@ -438,13 +393,11 @@ class UpdateKernel {
   std::vector<int64_t> masked_idx_;
   TL masks_;
   Tensor buffer_, bc_buffer_;
-  TL avg_, soft_target_;
   TL mu_w_, mu_b_, vl_w_, vl_b_, f_w_, f_b_, f_zero_, tv_w_, tv_b_;
   Tensor rows_, cols_, scatter_, rows_onehot_, low_, scale_, found_, one_;
   int64_t d_ = 0, n_ = 0;
-  double gamma_ = 0, mu_slope_ = 0, huber_delta_ = 0, l_diag_eps_ = 0, l_scale_ = 1,
-         l_preact_clip_ = 0, hindsight_bc_ = 0, hindsight_model_ = 0, grad_clip_ = 0,
-         adam_eps_ = 0, beta1_ = 0, beta2_ = 0, tau_ = 0;
+  double gamma_ = 0, mu_slope_ = 0, l_diag_eps_ = 0, hindsight_bc_ = 0, hindsight_model_ = 0,
+         adam_eps_ = 0, beta1_ = 0, beta2_ = 0;
   int64_t num_threads_ = 1;
   bool flush_denormal_ = true;
   std::mutex mu_;                 // with cv_: the worker's sleep between bursts of updates
@@ -456,19 +409,17 @@ class UpdateKernel {
   std::optional<Job> job_;        // written by start, read by the worker (ordered by state_)
   std::vector<double> result_;
   std::exception_ptr error_;
-  bool huber_ = false, softplus_ = true, v_output_relu_ = false, unit_bounds_ = true,
-       l_input_action_ = false, bc_bce_ = false, model_batch_ = false;
+  bool softplus_ = true, unit_bounds_ = true;
 };
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "muscle_naf: one NAF update in ATen, GIL released (see naf_agent_node/kernel.py)";
   py::class_<UpdateKernel>(m, "UpdateKernel")
       .def(py::init<const py::dict&, TL, TL, TL, Tensor, std::vector<int64_t>,
-                    std::vector<int64_t>, TL, TL, Tensor, Tensor, TL, TL, TL>())
+                    std::vector<int64_t>, TL, TL, Tensor, Tensor, TL>())
       .def("update", &UpdateKernel::update, py::arg("idx"), py::arg("bc_idx"), py::arg("lr"),
-           py::arg("avg_rate"), py::call_guard<py::gil_scoped_release>())
-      .def("start", &UpdateKernel::start, py::arg("idx"), py::arg("bc_idx"), py::arg("lr"),
-           py::arg("avg_rate"))
+           py::call_guard<py::gil_scoped_release>())
+      .def("start", &UpdateKernel::start, py::arg("idx"), py::arg("bc_idx"), py::arg("lr"))
       .def("gradients", &UpdateKernel::gradients, py::arg("idx"), py::arg("bc_idx"),
            py::call_guard<py::gil_scoped_release>())
       .def("wait", &UpdateKernel::wait, py::call_guard<py::gil_scoped_release>());

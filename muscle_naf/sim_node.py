@@ -300,8 +300,8 @@ def main(args=None):
     node = None
     try:
         node = MuscleSimNode()
-        # The classic executor: Jazzy's experimental EventsExecutor left this node's service
-        # unanswered and ignored Ctrl-C when we tried it (the agent node uses it fine).
+        # The classic executor: with Jazzy's experimental EventsExecutor this node's service
+        # goes unanswered and Ctrl-C is ignored (the agent node, which has no service, uses it).
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
