@@ -19,7 +19,7 @@ from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS,
                                    from_point, run_node)
 from muscle_naf_msgs.msg import EpisodeSummary, MuscleExcitation, MuscleLayout, StepFeedback
 from muscle_sim_node.layout import observation_box
-from muscle_sim_node.task import hindsight_transition
+from muscle_sim_node.task import hindsight_observation
 from naf_agent_node.agent import NAFAgent
 from naf_agent_node.checkpoints import PREVIOUS, CheckpointError, load_with_fallback, rotate
 from naf_agent_node.config import ConfigError, load_agent_config
@@ -159,10 +159,9 @@ class NafAgentNode(Node):
         """The stream's hindsight rule: MuscleEnv.relabel's, with the curriculum's threshold."""
         def relabel(point_mass, step, goal=None, previous_point_mass=None):
             threshold = self.agent.success_threshold or float(lay.success_threshold)
-            target, r, terminal = hindsight_transition(point_mass, step, threshold,
-                                                       float(lay.success_reward), lay.dimension,
-                                                       goal, previous_point_mass)
-            return np.clip(target, *box).astype(np.float32), r, terminal
+            return hindsight_observation(box, point_mass, step, threshold,
+                                         float(lay.success_reward), lay.dimension, goal,
+                                         previous_point_mass)
         return relabel
 
     def load_checkpoint(self) -> NAFAgent:

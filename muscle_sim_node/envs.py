@@ -25,7 +25,7 @@ import numpy as np
 from gymnasium import spaces
 
 from .layout import PAPER_ENVS, Layout, load_layout, observation_box
-from .task import MuscleTask, hindsight_transition
+from .task import MuscleTask, hindsight_observation
 
 
 class MuscleEnv(gym.Env):
@@ -60,16 +60,13 @@ class MuscleEnv(gym.Env):
 
     def relabel(self, info, goal=None, previous_point_mass=None):
         """(obs, reward, terminal) of the step that produced `info`, relabelled with another
-        target (task.hindsight_transition): by default the achieved point-mass position, or
+        target (task.hindsight_observation): by default the achieved point-mass position, or
         `goal` (then previous_point_mass, P before the step, is needed). The hook the NAF
         trainer's hindsight replay looks for."""
         lay = self.task.layout
-        target, r, terminal = hindsight_transition(info['point_mass'], info['step'],
-                                                   lay.success_threshold, lay.success_reward,
-                                                   lay.dimension, goal, previous_point_mass)
-        obs = np.clip(target, self.observation_space.low,
-                      self.observation_space.high).astype(np.float32)
-        return obs, r, terminal
+        box = (self.observation_space.low, self.observation_space.high)
+        return hindsight_observation(box, info['point_mass'], info['step'], lay.success_threshold,
+                                     lay.success_reward, lay.dimension, goal, previous_point_mass)
 
     def _obs(self, result):
         if result.step == 0:     # the target is constant within an episode

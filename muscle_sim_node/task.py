@@ -94,6 +94,16 @@ def hindsight_transition(point_mass, step_index: int, threshold: float, success_
     return target, r, terminal
 
 
+def hindsight_observation(box, point_mass, step_index: int, threshold: float,
+                          success_reward: float, dimension: int = 3, goal=None,
+                          previous_point_mass=None):
+    """hindsight_transition with the target as the policy observes it: clipped to the
+    observation box (low, high), float32 (the env's and the agent node's relabelling)."""
+    target, r, terminal = hindsight_transition(point_mass, step_index, threshold, success_reward,
+                                               dimension, goal, previous_point_mass)
+    return np.clip(target, *box).astype(np.float32), r, terminal
+
+
 @dataclass
 class StepResult:
     """One observation of the task, after reset() (step 0) or after a step()."""

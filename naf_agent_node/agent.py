@@ -158,13 +158,16 @@ class NAFAgent:
     # -------------------------------------------------------------- experience
     def observe(self, obs, action, reward, next_obs, terminal: bool, stream: int = 0):
         """Stage one env step in the stream's episode buffer (counts as an env step)."""
-        self.observe_relabelled(obs, action, reward, next_obs, terminal, stream)
+        self._stage(obs, action, reward, next_obs, terminal, stream)
         self.replay.stream(stream).steps += 1
         self.total_steps += 1
 
     def observe_relabelled(self, obs, action, reward, next_obs, terminal: bool, stream: int = 0):
         """Stage an extra, relabelled copy of a step (hindsight replay): it goes through the
         episode buffer like the real step (discarded with it) but is not an env step."""
+        self._stage(obs, action, reward, next_obs, terminal, stream)
+
+    def _stage(self, obs, action, reward, next_obs, terminal: bool, stream: int):
         z = self.normalize_obs(obs)
         # hindsight copies pass the same array as obs and next_obs: normalise it once
         z_next = z if next_obs is obs else self.normalize_obs(next_obs)

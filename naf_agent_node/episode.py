@@ -21,7 +21,7 @@ position the point mass reached (observe_relabelled) and the (position, action) 
 (observe_achieved); with hindsight_future, at the episode's end, its 'future' copies
 (naf_agent_node.hindsight). relabel(point_mass, step, goal=None, previous_point_mass=None)
 -> (obs, reward, terminal) is the stream's rule (the env's MuscleEnv.relabel, or the
-layout's task.hindsight_transition in the node).
+layout's task.hindsight_observation in the node).
 
 Phases: mode 'train' learns with exploration; after train_steps (if > 0) it evaluates
 eval_episodes episodes greedily (or finishes if 0), not counting the episode each stream

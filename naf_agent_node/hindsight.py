@@ -3,7 +3,7 @@
 The 'final' copy of a step (its own end position as the target) is stored right after the
 step. The 'future' copies need positions reached later, so a FutureRelabeller keeps one
 episode's steps and, at the episode's end, relabels each step t with k positions P_j reached
-at steps j > t. The env's rule scores them (MuscleEnv.relabel / task.hindsight_transition):
+at steps j > t. The env's rule scores them (MuscleEnv.relabel / task.hindsight_observation):
 near misses get the paper's -1 or 1/t, hits its omega. Used by the in-process trainer and the
 agent node alike.
 """

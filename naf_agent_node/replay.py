@@ -56,12 +56,12 @@ class Ring:
 
 class EpisodeBuffer:
     """One stream's running episode: rows staged until the episode ends. A buffer that fills
-    up spills its oldest half to the back ring (counted in ``spilled``)."""
+    up spills its oldest half to the back ring (an episode longer than the buffer is then
+    partly learned from before it ends)."""
 
     def __init__(self, capacity: int, width: int):
         self.rows = np.zeros((capacity, width), dtype=np.float32)
         self.length = 0
-        self.spilled = 0
 
     def next_row(self, spill: Callable[[np.ndarray], None]) -> np.ndarray:
         """The row to write next (spilling half the buffer through spill() if it is full)."""
@@ -70,7 +70,6 @@ class EpisodeBuffer:
             spill(self.rows[:half])
             self.rows[:self.length - half] = self.rows[half:self.length]
             self.length -= half
-            self.spilled += half
         row = self.rows[self.length]
         self.length += 1
         return row
