@@ -5,7 +5,8 @@
         [--steps 3000] [--envs point2d_6 point2d_24] [--out runs/bench_results/compare.json]
 
 Runs each tree's own bench/bench_naf_speed.py, alternating (base, this, base, this, ...) so
-that both see the same machine load, and prints the median of each figure per tree. Both
+that both see the same machine load, and prints the median and the best of each figure per
+tree (best: the highest rate, the lowest time; other load only ever slows a run down). Both
 trees run on this tree's Python environment, each with its own code first on PYTHONPATH (and
 its own C++ kernel build, which is built first if needed).
 """
@@ -56,10 +57,15 @@ def main():
         for fig in FIGURES:
             vals = {name: [r[eid][fig] for r in runs[name] if fig in r[eid]] for name in trees}
             if all(vals.values()):
-                table[f'{eid} {fig}'] = {name: statistics.median(v) for name, v in vals.items()}
-    print(f'{"figure (median of " + str(args.rounds) + ")":48s} {"base":>10s} {"this":>10s} {"this/base":>10s}')
+                best = min if fig.startswith('update_us') else max
+                table[f'{eid} {fig}'] = {
+                    **{name: statistics.median(v) for name, v in vals.items()},
+                    **{f'{name}_best': best(v) for name, v in vals.items()}}
+    print(f'{"figure (" + str(args.rounds) + " runs each)":44s} {"base":>8s} {"this":>8s} '
+          f'{"this/base":>9s} {"best base":>9s} {"best this":>9s} {"this/base":>9s}')
     for key, v in table.items():
-        print(f'{key:48s} {v["base"]:10.1f} {v["this"]:10.1f} {v["this"] / v["base"]:10.3f}')
+        print(f'{key:44s} {v["base"]:8.1f} {v["this"]:8.1f} {v["this"] / v["base"]:9.3f} '
+              f'{v["base_best"]:9.1f} {v["this_best"]:9.1f} {v["this_best"] / v["base_best"]:9.3f}')
     if args.out:
         out = pathlib.Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
