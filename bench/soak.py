@@ -214,7 +214,8 @@ def soak(args) -> int:
     stats = json.loads((run_dir / 'training.json').read_text()) \
         if (run_dir / 'training.json').is_file() else {}
     rows = [line.split(',') for line in (run_dir / 'episodes_train.csv').read_text().splitlines()
-            if line] if (run_dir / 'episodes_train.csv').is_file() else []
+            if line and not line.startswith('mode,')] \
+        if (run_dir / 'episodes_train.csv').is_file() else []
     relay_counts = {}
     for line in relay.log_path.read_text().splitlines():
         if line.startswith('RELAY '):

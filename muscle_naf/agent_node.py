@@ -2,21 +2,31 @@
 driver (naf_agent_node.episode), which decides what to do with each StepFeedback(e, k) of the
 simulators in `env_namespaces`; this node maps parameters, topics, timers and files onto it.
 The excitation (e, k) is published before the gradient update runs, so the update overlaps
-with the simulator's step."""
+with the simulator's step.
+
+Each simulator's layout is pinned: the first valid muscle_layout of a namespace configures
+it; a different one later (a restarted simulator with another layout, another publisher) is
+refused and counted in `diagnostics`, so observation scaling and evaluation thresholds come
+from the pinned layout only. Excitations carry this node's controller id (the simulator obeys
+one controller at a time) and the d_thres it asks for."""
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import pathlib
+import secrets
 import time
 from dataclasses import dataclass
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
-from std_msgs.msg import Float64
+from std_msgs.msg import Header
 
-from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS, declare,
-                                   from_point, run_node)
+from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS, VIEW_QOS,
+                                   ThrottledCounter, declare, from_point, on_parameter_change,
+                                   run_node)
 from muscle_naf_msgs.msg import EpisodeSummary, MuscleExcitation, MuscleLayout, StepFeedback
 from muscle_sim_node.layout import observation_box
 from muscle_sim_node.task import hindsight_observation
@@ -51,9 +61,23 @@ PARAMETERS = {  # name: (default, description, declare() options)
                                'recorders) to wait for, at most 10 s after start-up, before the '
                                'first answer: a recorder started with the stack then has the '
                                'first episode complete.', {'low': 0, 'high': 100}),
-    'progress_period': (5.0, 'Wall time (s) between progress log lines; 0 disables.',
-                        {'low': 0.0, 'high': 3600.0}),
+    'progress_period': (5.0, 'Wall time (s) between progress log lines; 0 disables. Can be '
+                        'set at run time.', {'low': 0.0, 'high': 3600.0, 'read_only': False}),
 }
+
+EPISODE_COLUMNS = ['mode', 'namespace', 'episode', 'steps', 'total_reward', 'final_distance',
+                   'success', 'total_steps']
+
+
+def layout_digest(msg: MuscleLayout) -> str:
+    """A layout's identity: its content without the header (stamps differ). Hashed from the
+    message's repr (every field, floats to the last bit), not from its CDR bytes, whose
+    alignment padding is not guaranteed to be zeroed."""
+    header, msg.header = msg.header, Header()
+    try:
+        return hashlib.sha256(repr(msg).encode()).hexdigest()[:16]
+    finally:
+        msg.header = header
 
 
 @dataclass
@@ -63,8 +87,12 @@ class Link:
     namespace: str
     publisher: object
     summary_publisher: object
-    threshold_publisher: object
-    layout: MuscleLayout | None = None
+    layout_topic: str = ''
+    layout: MuscleLayout | None = None      # the pinned layout
+    digest: str | None = None               # its layout_digest
+    mismatched: bool = False                # the simulator now presents another layout
+    layout_fresh: bool = False              # a layout arrived since the last feedback taken
+    last_episode: int = -1                  # the highest episode number taken from it
     obs_box: tuple | None = None            # (low, high) of the target observation
     last_sent: MuscleExcitation | None = None
 
@@ -93,17 +121,17 @@ class NafAgentNode(Node):
         self.agent: NAFAgent | None = None
         if self.checkpoint:  # before any traffic: a bad file ends the node at once (exit 2)
             self.set_agent(self.load_checkpoint())
-        self.threshold_started, self.published_threshold = False, None
+        self.controller_id = f'{self.get_fully_qualified_name()}#{secrets.token_hex(4)}'
+        self.refused = ThrottledCounter(self.get_logger(), self.get_clock())
+        self.logged_threshold = None
         self.links = []
         for i, ns in enumerate(namespaces):
             prefix = f'{ns}/' if ns else ''
             # Summaries go to the simulator's namespace, so each namespace holds a complete
-            # record of its episodes (one recorder per namespace). The d_thres curriculum:
-            # the agent decides, the simulator applies (latched).
-            s = Link(i, ns, *(self.create_publisher(t, prefix + name, qos) for t, name, qos in (
-                (MuscleExcitation, 'excitation', STREAM_QOS),
-                (EpisodeSummary, 'episode_summary', STREAM_QOS),
-                (Float64, 'success_threshold', LATCHED_QOS))))
+            # record of its episodes (one recorder per namespace).
+            s = Link(i, ns, *(self.create_publisher(t, prefix + name, STREAM_QOS) for t, name in (
+                (MuscleExcitation, 'excitation'), (EpisodeSummary, 'episode_summary'))),
+                layout_topic=prefix + 'muscle_layout')
             self.create_subscription(MuscleLayout, prefix + 'muscle_layout',
                                      lambda m, s=s: self.on_layout(s, m), LATCHED_QOS)
             self.create_subscription(StepFeedback, prefix + 'step_feedback',
@@ -111,13 +139,21 @@ class NafAgentNode(Node):
             self.links.append(s)
         self.create_timer(min(1.0, self.sim_timeout / 4),
                           lambda: self.driver.check_timeouts(time.monotonic(), self.sim_timeout))
-        if p['progress_period'] > 0:
-            self.create_timer(p['progress_period'], self.log_progress)
+        self.progress_timer = None
+        self.set_progress_period(p['progress_period'])
+        on_parameter_change(self, {'progress_period': self.set_progress_period})
+        self.pub_diag = self.create_publisher(DiagnosticArray, 'diagnostics', VIEW_QOS)
+        self.create_timer(1.0, self.publish_diagnostics)
         self.started = time.monotonic()
         self.progress_mark = (time.monotonic(), 0)
         self.train_clock = None  # (wall time, agent steps) when this process started stepping
-        self.episode_log = open(self.run_dir / f'episodes_{self.mode}.csv', 'a', newline='')
+        log = self.run_dir / f'episodes_{self.mode}.csv'
+        new_log = not log.is_file() or log.stat().st_size == 0
+        self.episode_log = open(log, 'a', newline='')
         self.episode_csv = csv.writer(self.episode_log)
+        if new_log:                     # a resumed run appends to its log, under one header
+            self.episode_csv.writerow(EPISODE_COLUMNS)
+            self.episode_log.flush()
         self.get_logger().info(f'{self.mode} mode, driving {len(self.links)} simulator(s): '
                                f'{[ns or "/" for ns in namespaces]}; run dir {self.run_dir}')
 
@@ -125,35 +161,59 @@ class NafAgentNode(Node):
         self.agent = self.driver.agent = agent
         self.last_checkpoint_step = agent.total_steps
 
+    def set_progress_period(self, period: float):
+        if self.progress_timer is not None:
+            self.destroy_timer(self.progress_timer)
+        self.progress_timer = self.create_timer(period, self.log_progress) if period > 0 else None
+
     # --- set-up once a layout is known -----------------------------------------------------
     def on_layout(self, s: Link, msg: MuscleLayout):
+        where = f"muscle_layout of '{s.namespace or '/'}'"
+        digest = layout_digest(msg)
+        s.layout_fresh = True
+        if s.digest is not None:
+            if digest == s.digest:      # the same layout again (a restarted simulator)
+                if s.mismatched:
+                    s.mismatched = False
+                    self.get_logger().info(f'{where}: the pinned layout is back; driving it')
+                return
+            # Refused either way. If the topic has no other publisher, the simulator itself
+            # (restarted) presents another layout: it is not driven until the pinned one is
+            # back. Otherwise another publisher sent it, and the simulator is driven on.
+            alone = self.count_publishers(s.layout_topic) <= 1
+            self.refused.add('refused_layout_changed',
+                             f"{where}: '{msg.env_name}' differs from the pinned "
+                             f"'{s.layout.env_name}' (digest {digest} != {s.digest})"
+                             + ('; not driving this simulator until it presents the pinned '
+                                'layout' if alone else '; from another publisher'))
+            s.mismatched = s.mismatched or alone
+            return
         anchors = np.array([from_point(p) for p in msg.anchors], dtype=np.float64).reshape(-1, 3)
         n = len(msg.muscle_names)
+        threshold = float(msg.success_threshold)
         if not n or len(anchors) != n or msg.dimension not in (2, 3) or \
-                not np.all(np.isfinite(anchors)):
-            self.get_logger().error(f"simulator '{s.namespace}' sent a malformed muscle_layout "
-                                    f'({n} names, {len(anchors)} anchors, dimension '
-                                    f'{msg.dimension}): ignoring it')
+                not np.all(np.isfinite(anchors)) or not 0.0 < threshold <= 1.0:
+            self.refused.add('refused_layout_malformed',
+                             f'{where}: {n} names, {len(anchors)} anchors, dimension '
+                             f'{msg.dimension}, success_threshold {threshold}')
+            return
+        if self.agent is not None and self.agent.act_dim != n:
+            self.refused.add('refused_layout_muscles',
+                             f'{where}: {n} muscles, the agent has {self.agent.act_dim}')
             return
         # the same observation box as the Gymnasium env (muscle_sim_node.layout), so a fresh
         # agent scales targets exactly as the in-process trainer does
-        s.layout, s.obs_box = msg, observation_box(anchors, msg.dimension)
+        s.layout, s.digest, s.obs_box = msg, digest, observation_box(anchors, msg.dimension)
+        self.get_logger().info(f"{where}: pinned '{msg.env_name}' ({n} muscles, digest {digest})")
         if self.agent is None:
             if self.mode != 'train':
                 raise ConfigError(f'mode {self.mode} needs the checkpoint parameter')
             low, high = s.obs_box
             self.set_agent(NAFAgent(3, n, self.config, seed=self.seed, obs_low=low, obs_high=high))
-        if self.agent.act_dim != n:
-            self.get_logger().error(f"simulator '{s.namespace}' has {n} muscles, the agent "
-                                    f'{self.agent.act_dim}: ignoring it')
-            s.layout = None
-            return
-        self.driver.configure(s.index, self.relabel_rule(msg, s.obs_box),
-                              float(msg.success_threshold))
-        if not self.threshold_started:   # the curriculum starts from the first layout's d_thres
-            self.threshold_started = True
-            self.agent.set_success_threshold(float(msg.success_threshold))
-            self.publish_threshold()
+        self.driver.configure(s.index, self.relabel_rule(msg, s.obs_box), threshold)
+        if self.logged_threshold is None:   # the curriculum starts from the first layout's d_thres
+            self.logged_threshold = threshold
+            self.agent.set_success_threshold(threshold)
 
     def relabel_rule(self, lay: MuscleLayout, box):
         """The stream's hindsight rule: MuscleEnv.relabel's, with the curriculum's threshold."""
@@ -178,10 +238,16 @@ class NafAgentNode(Node):
 
     # --- the lock-step loop ---------------------------------------------------------------
     def on_feedback(self, s: Link, fb: StepFeedback):
+        if self.agent is None or s.layout is None or s.mismatched:
+            return      # not heard: a mismatched simulator's partial episode times out
+        if fb.step == 0 and fb.episode <= s.last_episode and not s.layout_fresh:
+            # A restarted simulator (its episodes count from 0 again): driven only once its
+            # layout, published before its first feedback, has been checked against the pin.
+            # It republishes this feedback after its feedback_timeout.
+            return
+        s.layout_fresh, s.last_episode = False, max(s.last_episode, fb.episode)
         now = time.monotonic()
         self.driver.heard(s.index, now)
-        if self.agent is None or s.layout is None:
-            return
         if self.driver.streams[s.index].episode < 0 and now - self.started < 10.0 and (
                 s.publisher.get_subscription_count() < self.excitation_subscribers
                 or any(o.layout is None for o in self.links)):
@@ -200,7 +266,9 @@ class NafAgentNode(Node):
         elif out.kind == ACT:
             if self.train_clock is None:
                 self.train_clock = (time.monotonic(), self.agent.total_steps)
-            msg = MuscleExcitation(episode=fb.episode, step=fb.step, excitation=out.action.tolist())
+            msg = MuscleExcitation(episode=fb.episode, step=fb.step, excitation=out.action.tolist(),
+                                   controller=self.controller_id,
+                                   success_threshold=self.threshold_request(s))
             msg.header.frame_id = FRAME_ID
             msg.header.stamp = self.get_clock().now().to_msg()
             s.publisher.publish(msg)
@@ -212,8 +280,10 @@ class NafAgentNode(Node):
                     self.save_checkpoint('latest')
 
     def on_episode_end(self, s: Link, end):
-        if end.learned:
-            self.publish_threshold()
+        if end.learned and self.agent.success_threshold not in (None, self.logged_threshold):
+            self.logged_threshold = self.agent.success_threshold
+            self.get_logger().info(f'curriculum: success threshold now '
+                                   f'{self.logged_threshold * 1000:.2f} mm')
         summary = EpisodeSummary(episode=end.episode, mode=end.mode, env_namespace=s.namespace,
                                  steps=end.steps, total_reward=end.total_reward,
                                  final_distance=end.final_distance, success=bool(end.success),
@@ -246,11 +316,6 @@ class NafAgentNode(Node):
         self.write_training_stats()
         path = self.save_checkpoint('final')
         self.get_logger().info(f'training done at {self.agent.total_steps} steps; saved {path}')
-        if self.driver.evaluating and self.published_threshold is not None:
-            # Evaluate with the layout's own d_thres, as the in-process evaluation does: undo
-            # the curriculum (the driver does not count the episodes already started with it).
-            for s in (s for s in self.links if s.layout is not None):
-                s.threshold_publisher.publish(Float64(data=float(s.layout.success_threshold)))
 
     def finish_evaluation(self):
         stats = self.driver.evaluation_summary()
@@ -261,15 +326,28 @@ class NafAgentNode(Node):
         print(f"EVALUATION n={stats['n']} rmse_mm={stats['rmse'] * 1000:.3f} "
               f"success_rate={stats['success_rate']:.3f}", flush=True)
 
-    def publish_threshold(self):
-        threshold = self.agent.success_threshold
-        if self.mode != 'train' or threshold is None or threshold == self.published_threshold:
-            return
-        for s in self.links:
-            s.threshold_publisher.publish(Float64(data=float(threshold)))
-        if self.published_threshold is not None:
-            self.get_logger().info(f'curriculum: success threshold now {threshold * 1000:.2f} mm')
-        self.published_threshold = threshold
+    def threshold_request(self, s: Link) -> float:
+        """The d_thres this simulator is asked to apply from its next episode on: the
+        curriculum's while learning; the pinned layout's own otherwise, so evaluation judges
+        as the in-process evaluation does (the driver does not count episodes that started
+        under the curriculum)."""
+        if self.driver.learning and self.agent.success_threshold is not None:
+            return float(self.agent.success_threshold)
+        return float(s.layout.success_threshold)
+
+    def publish_diagnostics(self):
+        counts = {**self.refused.counts, **{f'faults_{k}': v for k, v in
+                                            self.driver.faults.items()}}
+        pinned = ', '.join(f"{s.namespace or '/'}: {s.layout.env_name}" for s in self.links
+                           if s.layout is not None) or 'no layout yet'
+        status = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.get_fully_qualified_name(),
+                                  message=f'{self.driver.phase}; controller {self.controller_id}; '
+                                          f'pinned {pinned}', hardware_id='naf_agent_node',
+                                  values=[KeyValue(key=k, value=str(v))
+                                          for k, v in sorted(counts.items())])
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(msg)
 
     def save_checkpoint(self, name: str) -> pathlib.Path:
         path = self.run_dir / f'checkpoint_{name}.pt'

@@ -18,10 +18,9 @@ STACK_TOPICS = {
     'point_mass_pose': 'geometry_msgs/msg/PoseStamped',
     'muscle_layout': 'muscle_naf_msgs/msg/MuscleLayout',
     'muscle_markers': 'visualization_msgs/msg/MarkerArray',
-    'success_threshold': 'std_msgs/msg/Float64',
 }
 # Topics published with TRANSIENT_LOCAL durability (latched) by the stack.
-LATCHED_TOPICS = {'muscle_layout', 'success_threshold'}
+LATCHED_TOPICS = {'muscle_layout'}
 
 CUSTOM_PACKAGE = 'muscle_naf_msgs'
 # rosbag2 metadata version: 8 is what Jazzy's rosbag2 writes and reads (version 9 stores

@@ -57,6 +57,16 @@ def declare(node, name: str, default: Any, description: str, *, low=None, high=N
     return value
 
 
+def on_parameter_change(node, setters: dict):
+    """Apply run-time changes of the parameters declared with read_only=False: setters maps a
+    name to a function of the new value (rclpy has already checked its type and range)."""
+    def apply(parameters):
+        for p in parameters:
+            if p.name in setters:
+                setters[p.name](p.value)
+    node.add_post_set_parameters_callback(apply)
+
+
 EXECUTORS = ('events', 'single_threaded')
 
 

@@ -3,7 +3,11 @@
 Lock-step mode (training, reproducible): StepFeedback(episode e, step k) is answered by a
 MuscleExcitation tagged (e, k), which advances exactly one control period and yields
 StepFeedback(e, k + 1). Realtime mode: a timer steps at the control rate with the latest
-excitation (zero-order hold). See docs/ARCHITECTURE.md for the topics.
+excitation (zero-order hold). In both modes one command source at a time is obeyed
+(muscle_naf.command_claim); untagged commands only with accept_untagged. Where the package
+simulation_interfaces is installed, its standard services pause, stop, step and reset the
+simulation (muscle_naf.sim_standard); all of the above is what it does while playing. See
+docs/ARCHITECTURE.md for the topics, docs/NODES.md for the command-source policy.
 """
 from __future__ import annotations
 
@@ -18,12 +22,15 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from std_msgs.msg import ColorRGBA, Float64, Float64MultiArray
+from std_msgs.msg import ColorRGBA, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
+from muscle_naf.command_claim import UNTAGGED, CommandClaim
 from muscle_naf.ros_common import (FRAME_ID, LATCHED_QOS, STREAM_QOS, VIEW_QOS,
                                    ThrottledCounter, declare, from_point, is_finite_point,
-                                   sigterm_as_keyboard_interrupt, to_point)
+                                   on_parameter_change, sigterm_as_keyboard_interrupt,
+                                   to_point)
+from muscle_naf.sim_standard import SimulationStandard
 from muscle_naf_msgs.msg import MuscleExcitation, MuscleLayout, StepFeedback
 from muscle_naf_msgs.srv import ResetEpisode
 from muscle_sim_node.layout import LayoutError, load_layout
@@ -63,8 +70,18 @@ class MuscleSimNode(Node):
                                        low=0.001, high=1000.0)
         self.visualization_period = declare(
             self, 'visualization_period', 0.1,
-            'Minimum wall time (s) between muscle_markers / pose messages; 0 publishes every step.',
-            low=0.0, high=60.0)
+            'Minimum wall time (s) between muscle_markers / pose messages; 0 publishes every '
+            'step. Can be set at run time.', low=0.0, high=60.0, read_only=False)
+        self.accept_untagged = declare(
+            self, 'accept_untagged', False,
+            'Also obey commands without a controller id (excitation_array, and MuscleExcitation '
+            'with an empty controller): they claim the simulator as one source, "untagged".')
+        self.claim = CommandClaim(declare(
+            self, 'claim_timeout', 2.0,
+            'Wall time (s) without a command from the controller that claimed this simulator '
+            'after which another source may claim it.', low=0.01, high=3600.0))
+        on_parameter_change(self, {'visualization_period':
+                                   lambda v: setattr(self, 'visualization_period', v)})
 
         overrides = {}
         if period > 0:
@@ -97,8 +114,6 @@ class MuscleSimNode(Node):
         self.create_subscription(Float64MultiArray, 'excitation_array', self.on_excitation_array,
                                  STREAM_QOS)
         self.create_service(ResetEpisode, 'reset_episode', self.on_reset_episode)
-        self.create_subscription(Float64, 'success_threshold', self.on_success_threshold,
-                                 LATCHED_QOS)
         self.pending_threshold = None
 
         self.last_feedback: StepFeedback | None = None
@@ -106,6 +121,8 @@ class MuscleSimNode(Node):
         self.last_view = -float('inf')
         self.held_excitation = np.zeros(self.task.num_muscles)
         self.counts = {'steps': 0, 'episodes': 0, 'stale_or_duplicate': 0, 'republished': 0}
+        # the standard simulation interfaces (play / pause / stop, stepping), where installed
+        self.standard = SimulationStandard(self)
 
         self.pub_layout.publish(self.layout_message())
         if self.mode == 'lockstep':
@@ -119,15 +136,25 @@ class MuscleSimNode(Node):
             f'control period {self.layout.control_period} s, d_thres {self.layout.success_threshold} m')
 
     # --- episode flow -------------------------------------------------------------------
-    def start_episode(self, target):
+    def start_episode(self, target, at_rest: bool | None = None):
+        """at_rest None: the point mass returns to rest as reset_point_mass says."""
         if self.pending_threshold is not None:  # never change the rule mid-episode
             self.task.set_success_threshold(self.pending_threshold)
             self.pending_threshold = None
-        self.publish_result(self.task.reset(target))
+        self.publish_result(self.task.reset(target, reset_point_mass=at_rest))
         self.counts['episodes'] += 1
 
     def advance(self, excitation: np.ndarray):
-        result = self.task.step(excitation)
+        """Stepping's one gate: `excitation` becomes the current excitation and takes one
+        control step, unless the simulation is paused or stopped (muscle_naf.sim_standard),
+        which only holds it."""
+        self.held_excitation = excitation
+        if self.standard.admit_step():
+            self.step_held()
+
+    def step_held(self):
+        """One control step with the current excitation, whatever the simulation state."""
+        result = self.task.step(self.held_excitation)
         self.counts['steps'] += 1
         self.publish_result(result)
         if result.terminal or result.truncated:  # the next episode starts by itself
@@ -161,11 +188,31 @@ class MuscleSimNode(Node):
         if raw.size and (raw.min() < 0.0 or raw.max() > 1.0):
             self.bad_input.add('clipped_out_of_range', f'{source}: values outside [0, 1] clipped')
 
+    def admitted(self, source: str, topic: str, values):
+        """The command's excitation if the command-source policy lets `source` command now,
+        else None (counted): untagged sources only with accept_untagged; a valid command, then
+        one claimed source at a time (muscle_naf.command_claim), so garbage claims nothing."""
+        if source == UNTAGGED and not self.accept_untagged:
+            self.bad_input.add('refused_untagged', f'{topic}: a command without a controller id '
+                               '(start the simulator with accept_untagged:=true to obey these)')
+            return None
+        excitation = self.checked(values, topic)
+        if excitation is None:
+            return None
+        if not self.claim.admit(source, time.monotonic()):
+            self.bad_input.add('refused_not_claimant',
+                               f"{topic}: from '{source}', but '{self.claim.owner}' drives this "
+                               'simulator')
+            return None
+        self.count_clipped(values, topic)
+        return excitation
+
     def on_excitation(self, msg: MuscleExcitation):
-        excitation = self.checked(msg.excitation, 'excitation')
+        excitation = self.admitted(msg.controller or UNTAGGED, 'excitation', msg.excitation)
         if excitation is None:
             return
-        self.count_clipped(msg.excitation, 'excitation')
+        if msg.success_threshold != 0.0:
+            self.request_threshold(msg.success_threshold)
         if self.mode == 'realtime':
             self.held_excitation = excitation
             return
@@ -177,21 +224,20 @@ class MuscleSimNode(Node):
     def on_excitation_array(self, msg: Float64MultiArray):
         # ros2_control forward-command convention: untagged, so in lock-step mode each
         # message advances the current step.
-        excitation = self.checked(msg.data, 'excitation_array')
+        excitation = self.admitted(UNTAGGED, 'excitation_array', msg.data)
         if excitation is None:
             return
-        self.count_clipped(msg.data, 'excitation_array')
         if self.mode == 'realtime':
             self.held_excitation = excitation
         else:
             self.advance(excitation)
 
-    def on_success_threshold(self, msg: Float64):
-        # d_thres curriculum from the agent; applied from the next episode on.
-        if not (math.isfinite(msg.data) and 0.0 < msg.data <= 1.0):
-            self.bad_input.add('rejected_threshold', f'success_threshold {msg.data} not in (0, 1] m')
+    def request_threshold(self, value: float):
+        # the controller's d_thres curriculum; applied from the next episode on
+        if not (math.isfinite(value) and 0.0 < value <= 1.0):
+            self.bad_input.add('rejected_threshold', f'success_threshold {value} not in (0, 1] m')
             return
-        self.pending_threshold = float(msg.data)
+        self.pending_threshold = None if value == self.task.layout.success_threshold else value
 
     def on_reset_episode(self, request, response):
         target = None
@@ -224,7 +270,8 @@ class MuscleSimNode(Node):
         if self.last_feedback is not None and \
                 time.monotonic() - self.last_progress > self.feedback_timeout:
             self.pub_feedback.publish(self.last_feedback)
-            self.counts['republished'] += 1
+            # while paused this only says "still here" (muscle_naf.sim_standard)
+            self.counts['republished' if self.standard.playing else 'republished_paused'] += 1
             self.last_progress = time.monotonic()
 
     def realtime_tick(self):
@@ -284,9 +331,12 @@ class MuscleSimNode(Node):
         return MarkerArray(markers=[anchors, muscles, target, point])
 
     def publish_diagnostics(self):
-        counts = {**self.counts, **self.bad_input.counts}
+        counts = {**self.counts, **self.bad_input.counts, 'claim_handovers': self.claim.handovers,
+                  'simulation_state': self.standard.state_name}
+        owner = self.claim.owner or 'none'
         status = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.get_fully_qualified_name(),
-                                  message=f'{self.mode}, episode {self.task.episode}',
+                                  message=f'{self.mode}, episode {self.task.episode}, '
+                                          f'commanded by {owner}',
                                   hardware_id=self.layout.name,
                                   values=[KeyValue(key=k, value=str(v)) for k, v in sorted(counts.items())])
         msg = DiagnosticArray(status=[status])

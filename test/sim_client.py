@@ -53,9 +53,11 @@ class SimClient:
                         timeout, 'the simulator (muscle_layout + excitation subscription)')
         return self.layout
 
-    def send(self, episode, step, excitation):
+    def send(self, episode, step, excitation, controller='test_sim_client', success_threshold=0.0):
         self.pub.publish(MuscleExcitation(episode=episode, step=step,
-                                          excitation=[float(a) for a in excitation]))
+                                          excitation=[float(a) for a in excitation],
+                                          controller=controller,
+                                          success_threshold=success_threshold))
 
     def next_feedback(self, after: int, timeout=10.0) -> StepFeedback:
         """Wait for the feedback message number `after` (0-based index into self.feedback)."""

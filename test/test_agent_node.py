@@ -16,7 +16,10 @@ def bringup(*args, timeout=600):
 
 
 def read_csv_rows(path):
-    return [line.split(',') for line in pathlib.Path(path).read_text().splitlines() if line]
+    """The data rows of an episode log (after its header row)."""
+    lines = pathlib.Path(path).read_text().splitlines()
+    assert lines[0].startswith('mode,namespace,episode,'), lines[:1]
+    return [line.split(',') for line in lines[1:] if line]
 
 
 def random_policy_final_distances(env_id, episodes, seed, **overrides):
@@ -130,7 +133,7 @@ def test_bringup_ctrl_c_saves_a_checkpoint(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         wait_for(lambda: (tmp_path / 'episodes_train.csv').is_file()
-                 and (tmp_path / 'episodes_train.csv').stat().st_size > 0, 90, what='an episode')
+                 and read_csv_rows(tmp_path / 'episodes_train.csv'), 90, what='an episode')
     finally:
         out = stop(proc, signal.SIGINT, timeout=40)
     assert proc.returncode == 130, out

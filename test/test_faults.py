@@ -75,7 +75,8 @@ def episodes(run_dir):
     path = run_dir / 'episodes_train.csv'
     if not path.is_file():
         return []
-    return [line.split(',') for line in path.read_text().splitlines() if line.count(',') == 7]
+    return [line.split(',') for line in path.read_text().splitlines()
+            if line.count(',') == 7 and not line.startswith('mode,')]
 
 
 def log_times(text, pattern):

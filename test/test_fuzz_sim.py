@@ -64,7 +64,8 @@ def sim():
     from ros_helpers import ros_env
     proc = subprocess.Popen([executable('muscle_sim_node'), '--ros-args', '--params-file',
                              str(ROOT / 'config' / 'point2d_6.yaml'), '-p', 'seed:=7',
-                             '-p', 'feedback_timeout:=60.0'], env=ros_env(),
+                             '-p', 'feedback_timeout:=60.0', '-p', 'accept_untagged:=true'],
+                            env=ros_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     client = SimClient(name='fuzz_client')
     client.wait_ready()
@@ -120,7 +121,7 @@ def test_fuzzed_excitations_are_rejected_counted_and_survived(sim):
     # Still serving the protocol: a valid excitation for the current step advances it.
     last = client.feedback[-1]
     n = len(client.feedback)
-    client.send(last.episode, last.step, [0.5] * N)
+    client.send(last.episode, last.step, [0.5] * N, controller='')  # the fuzz's source
     fb = client.spin_until(lambda: next((f for f in client.feedback[n:]
                                          if (f.episode, f.step) != (last.episode, last.step)),
                                         None), 10, 'the next step')

@@ -113,7 +113,8 @@ def test_truncation_at_step_limit_and_params_file_honoured(sim_factory, client):
 
 
 def test_bad_inputs_are_survived_counted_and_do_not_advance(sim_factory, client):
-    sim = sim_factory('point2d_6', '-p', 'seed:=2', '-p', 'feedback_timeout:=30.0')
+    sim = sim_factory('point2d_6', '-p', 'seed:=2', '-p', 'feedback_timeout:=30.0',
+                      '-p', 'accept_untagged:=true')
     c = client()
     c.wait_ready()
     c.spin_until(lambda: c.feedback, 10, 'step 0')
@@ -164,7 +165,7 @@ def test_lost_excitation_does_not_deadlock(sim_factory, client):
 
 def test_realtime_mode_steps_with_held_untagged_excitation(sim_factory, client):
     sim_factory('point2d_6', '-p', 'mode:=realtime', '-p', 'control_period:=0.05',
-                '-p', 'seed:=5')
+                '-p', 'seed:=5', '-p', 'accept_untagged:=true')
     c = client()
     c.wait_ready()
     from std_msgs.msg import Float64MultiArray
@@ -186,25 +187,47 @@ def test_bad_configuration_exits_2_with_a_clear_message():
     assert 'no_such_env' in out and 'Traceback' not in out
 
 
-def test_success_threshold_topic_applies_from_the_next_episode(sim_factory, client):
-    """The agent's d_thres curriculum reaches the simulator as a latched topic."""
-    from std_msgs.msg import Float64
-    from muscle_naf.ros_common import LATCHED_QOS
+def test_success_threshold_request_applies_from_the_next_episode(sim_factory, client):
+    """The agent's d_thres curriculum travels in its excitations; the simulator applies a
+    change from the next episode on, and refuses values outside (0, 1] m."""
     sim_factory('point2d_6', '-p', 'seed:=6', '-p', 'feedback_timeout:=30.0')
     c = client()
     c.wait_ready()
     c.spin_until(lambda: c.feedback, 10, 'step 0')
-    pub = c.node.create_publisher(Float64, 'success_threshold', LATCHED_QOS)
-    pub.publish(Float64(data=float('nan')))   # refused and counted
-    c.spin_until(lambda: int(c.diagnostics.get('rejected_threshold', 0)) == 1, 5, 'diagnostics')
-    pub.publish(Float64(data=0.2))            # 20 cm: every in-domain target is "reached"
-    c.spin_for(0.5)
     episode = c.feedback[-1].episode
-    c.send(episode, 0, [0.0] * 6)
-    fb = c.wait_step(episode, 1)  # the running episode keeps its rule (5 mm)
+    c.send(episode, 0, [0.0] * 6, success_threshold=float('nan'))    # refused and counted
+    c.wait_step(episode, 1)                                          # the excitation applies
+    c.spin_until(lambda: int(c.diagnostics.get('rejected_threshold', 0)) == 1, 5, 'diagnostics')
+    c.send(episode, 1, [0.0] * 6, success_threshold=0.2)  # 20 cm: every in-domain target "reached"
+    fb = c.wait_step(episode, 2)  # the running episode keeps its rule (5 mm)
     assert fb.terminal == (fb.distance <= 0.005)
     start = c.reset()  # next episode: 0.2 m applies
     assert start.success
     c.send(start.feedback.episode, 0, [0.0] * 6)
     fb = c.wait_step(start.feedback.episode, 1)
     assert fb.terminal and fb.reward == 5.0
+
+
+def test_one_command_source_at_a_time(sim_factory, client):
+    """Lock-step: untagged commands are refused by default; the first controller claims the
+    simulator, another is refused until the first has been silent for claim_timeout."""
+    from std_msgs.msg import Float64MultiArray
+    sim_factory('point2d_6', '-p', 'seed:=7', '-p', 'feedback_timeout:=30.0',
+                '-p', 'claim_timeout:=1.0')
+    c = client()
+    c.wait_ready()
+    c.spin_until(lambda: c.feedback, 10, 'step 0')
+    episode = c.feedback[-1].episode
+    c.pub_array.publish(Float64MultiArray(data=[0.5] * 6))              # untagged
+    c.send(episode, 0, [0.5] * 6, controller='')                        # untagged too
+    c.spin_until(lambda: int(c.diagnostics.get('refused_untagged', 0)) == 2, 5, 'refusals')
+    assert not [f for f in c.feedback if f.step > 0]
+    c.send(episode, 0, [0.5] * 6, controller='agent_a')                 # claims it
+    c.wait_step(episode, 1)
+    c.send(episode, 1, [0.5] * 6, controller='agent_b')                 # refused
+    c.spin_until(lambda: int(c.diagnostics.get('refused_not_claimant', 0)) == 1, 5, 'refusal')
+    assert not [f for f in c.feedback if f.episode == episode and f.step > 1]
+    c.spin_for(1.2)                                                     # a silent for > 1 s
+    c.send(episode, 1, [0.5] * 6, controller='agent_b')                 # b takes over
+    c.wait_step(episode, 2)
+    c.spin_until(lambda: int(c.diagnostics.get('claim_handovers', 0)) == 2, 5, 'handover')

@@ -8,3 +8,11 @@ uint32 step
 # One excitation per muscle, dimensionless in [0, 1], in MuscleLayout.muscle_names order.
 # Values outside [0, 1] are clipped; NaN/Inf or a wrong length rejects the whole message.
 float32[] excitation
+# Who sends it: a controller id (naf_agent_node: its node name and a token drawn at start-up).
+# A simulator obeys one controller at a time: the first that sends, until it has been silent
+# for the simulator's claim_timeout. Empty: untagged, obeyed only by a simulator started with
+# accept_untagged:=true (like excitation_array).
+string controller
+# d_thres (m) the controller asks for from the next episode on (its curriculum); 0 keeps the
+# current one. Values outside (0, 1] are refused (the excitation still applies).
+float64 success_threshold
