@@ -65,7 +65,8 @@ PARAMETERS = {  # name: (default, description, declare() options)
                         'set at run time.', {'low': 0.0, 'high': 3600.0, 'read_only': False}),
 }
 
-EPISODE_COLUMNS = ['mode', 'namespace', 'episode', 'steps', 'total_reward', 'final_distance',
+# the in-process trainer's names where the concept is the same (naf_agent_node.plots reads both)
+EPISODE_COLUMNS = ['mode', 'namespace', 'episode', 'length', 'return', 'final_distance',
                    'success', 'total_steps']
 
 
@@ -325,6 +326,32 @@ class NafAgentNode(Node):
             f"success rate {stats['success_rate'] * 100:.1f} %")
         print(f"EVALUATION n={stats['n']} rmse_mm={stats['rmse'] * 1000:.3f} "
               f"success_rate={stats['success_rate']:.3f}", flush=True)
+        self.write_plots()
+
+    def write_plots(self):
+        """learning_curve.png (train mode), error_histogram.png, trajectories.png in run_dir,
+        as the in-process trainer writes them. A plot that fails is logged, not fatal."""
+        from naf_agent_node import plots
+        first = next((s for s in self.links if s.layout is not None), None)
+        if first is None:
+            return
+        self.episode_log.flush()
+        title = first.layout.env_name
+        anchors = np.array([from_point(p) for p in first.layout.anchors])
+        jobs = [('error_histogram', lambda path: plots.error_histogram(
+                    self.driver.eval_distances, path, threshold=float(
+                        first.layout.success_threshold), title=title)),
+                ('trajectories', lambda path: plots.trajectories(
+                    [p for _, p in self.driver.eval_paths],
+                    [t for t, _ in self.driver.eval_paths], path, anchors, title=title))]
+        if self.mode == 'train':
+            jobs.insert(0, ('learning_curve', lambda path: plots.learning_curve(
+                self.run_dir / 'episodes_train.csv', path, title=title)))
+        for name, plot in jobs:
+            try:
+                plot(self.run_dir / f'{name}.png')
+            except Exception as err:  # noqa: BLE001 - matplotlib missing, a font, a full disk
+                self.get_logger().warning(f'{name}.png not written: {type(err).__name__}: {err}')
 
     def threshold_request(self, s: Link) -> float:
         """The d_thres this simulator is asked to apply from its next episode on: the

@@ -43,6 +43,7 @@ from .hindsight import FutureRelabeller
 NOTHING, RESEND, ACT, END = 'nothing', 'resend', 'act', 'end'
 TRAINING_DONE, EVALUATION_DONE = 'training_done', 'evaluation_done'
 MODES = ('train', 'evaluate', 'act')
+PATHS_KEPT = 8    # evaluation episodes whose point-mass path is kept (for a plot)
 
 
 @dataclass
@@ -101,6 +102,7 @@ class _Stream:
     skip_eval_episode: bool = False    # started under the curriculum threshold
     ended: StepReport | None = None    # the last report of the episode END announced
     future: FutureRelabeller | None = None
+    path: list | None = None           # evaluation: the point mass's positions this episode
     last_heard: float | None = None
     lost_since: float | None = None
 
@@ -129,6 +131,7 @@ class EpisodeDriver:
         self.eval_distances: list[float] = []
         self.eval_successes: list[bool] = []
         self.eval_skipped = 0
+        self.eval_paths: list[tuple] = []  # (target, positions) of the first PATHS_KEPT episodes
         self.recent = collections.deque(maxlen=100)   # (final distance, success) of this phase
         self.steps_acted = 0
         self.faults = {'episodes_discarded': 0, 'steps_discarded': 0, 'simulator_timeouts': 0,
@@ -211,6 +214,10 @@ class EpisodeDriver:
                 return NOTHING
             s.episode, s.target, s.passive = r.episode, r.target, True
         s.step, s.obs, s.point_mass = r.step, r.target, r.point_mass
+        if self.evaluating and len(self.eval_paths) < PATHS_KEPT and r.point_mass is not None:
+            if r.step == 0 or s.path is None:
+                s.path = []
+            s.path.append(r.point_mass)
         return ACT
 
     def act(self, stream: int) -> np.ndarray:
@@ -244,6 +251,9 @@ class EpisodeDriver:
         elif self.evaluating:
             self.eval_distances.append(float(r.distance))
             self.eval_successes.append(bool(r.success))
+            if s.path and r.point_mass is not None and len(self.eval_paths) < PATHS_KEPT:
+                self.eval_paths.append((s.target, s.path + [r.point_mass]))
+            s.path = None
             if len(self.eval_distances) >= self.eval_episodes:
                 self.finished, end.phase = True, EVALUATION_DONE
         elif learning and self.train_steps and agent.total_steps >= self.train_steps:

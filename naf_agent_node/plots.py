@@ -33,6 +33,8 @@ def read_episode_csv(path):
 def learning_curve(csv_path, out_png, unit=('mm', 1000.0), title=''):
     plt = _plt()
     rows = read_episode_csv(csv_path)
+    if rows and 'mode' in rows[0]:      # the agent node's log: its training episodes
+        rows = [r for r in rows if r['mode'] == 'train']
     if not rows:
         return None
     steps = np.array([float(r['total_steps']) for r in rows])
