@@ -10,7 +10,7 @@ after each restart, and the agent's RSS over time (memory must not grow beyond t
 buffer). Everything goes to --run-dir (default: a fresh folder under runs/); the summary is
 printed as JSON and written to <run-dir>/soak.json.
 
-    python bench/soak.py relay --drop 0.01 [--seed 0]
+    python bench/soak.py relay --drop 0.01 [--seed 0] [--drop-terminal 0.5]
 
 The relay alone: step_feedback_raw -> step_feedback and excitation -> excitation_raw (in its
 namespace), dropping each message with probability --drop. The simulator is started with
@@ -38,7 +38,9 @@ sys.path.insert(0, str(ROOT))
 # --------------------------------------------------------------------------------------
 # The lossy relay
 # --------------------------------------------------------------------------------------
-def run_relay(drop: float, seed: int) -> int:
+def run_relay(drop: float, seed: int, drop_terminal: float = 0.0) -> int:
+    """Forward both ways, dropping each message with probability drop; and the first copy of
+    each terminal feedback with probability drop_terminal (later copies pass)."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
@@ -51,11 +53,18 @@ def run_relay(drop: float, seed: int) -> int:
     node = Node('lossy_relay')
     rng = random.Random(seed)
     counts = {'feedback_in': 0, 'feedback_dropped': 0, 'excitation_in': 0,
-              'excitation_dropped': 0}
+              'excitation_dropped': 0, 'terminal_dropped': 0}
+    terminals_seen = set()
 
     def forward(pub, kind):
         def cb(msg):
             counts[kind + '_in'] += 1
+            if kind == 'feedback' and (msg.terminal or msg.truncated) and \
+                    (msg.episode, msg.step) not in terminals_seen:
+                terminals_seen.add((msg.episode, msg.step))
+                if rng.random() < drop_terminal:
+                    counts['terminal_dropped'] += 1
+                    return
             if rng.random() < drop:
                 counts[kind + '_dropped'] += 1
                 return
@@ -262,8 +271,9 @@ def main(argv=None) -> int:
         ap = argparse.ArgumentParser(prog='soak.py relay')
         ap.add_argument('--drop', type=float, default=0.01)
         ap.add_argument('--seed', type=int, default=0)
+        ap.add_argument('--drop-terminal', type=float, default=0.0)
         a = ap.parse_args(argv[1:])
-        return run_relay(a.drop, a.seed)
+        return run_relay(a.drop, a.seed, a.drop_terminal)
     ap = argparse.ArgumentParser(prog='soak.py', description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--duration', type=float, default=600.0, help='seconds (default 600)')

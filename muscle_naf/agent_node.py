@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from std_msgs.msg import Header
 
@@ -125,6 +126,7 @@ class NafAgentNode(Node):
         self.controller_id = f'{self.get_fully_qualified_name()}#{secrets.token_hex(4)}'
         self.refused = ThrottledCounter(self.get_logger(), self.get_clock())
         self.logged_threshold = None
+        self.ended_from_copy = 0      # episodes closed from a step 0's copy of their end
         self.links = []
         for i, ns in enumerate(namespaces):
             prefix = f'{ns}/' if ns else ''
@@ -241,12 +243,15 @@ class NafAgentNode(Node):
     def on_feedback(self, s: Link, fb: StepFeedback):
         if self.agent is None or s.layout is None or s.mismatched:
             return      # not heard: a mismatched simulator's partial episode times out
-        if fb.step == 0 and fb.episode <= s.last_episode and not s.layout_fresh:
+        stream = self.driver.streams[s.index]
+        if fb.step == 0 and fb.episode <= s.last_episode and not s.layout_fresh and \
+                (fb.episode, fb.step) != (stream.episode, stream.step):
             # A restarted simulator (its episodes count from 0 again): driven only once its
             # layout, published before its first feedback, has been checked against the pin.
             # It republishes this feedback after its feedback_timeout.
             return
-        s.layout_fresh, s.last_episode = False, max(s.last_episode, fb.episode)
+        s.layout_fresh = False
+        s.last_episode = fb.episode if fb.step == 0 else max(s.last_episode, fb.episode)
         now = time.monotonic()
         self.driver.heard(s.index, now)
         if self.driver.streams[s.index].episode < 0 and now - self.started < 10.0 and (
@@ -256,6 +261,18 @@ class NafAgentNode(Node):
             # would get only a small share of a short run): the simulator republishes the
             # feedback, and after 10 s the agent starts with whoever is there.
             return
+        if fb.step == 0 and fb.ended_step > 0 and stream.obs is not None and \
+                (stream.episode, stream.step) == (fb.ended_episode, fb.ended_step - 1):
+            # The previous episode's last feedback was lost: close it from the copy this
+            # step 0 carries, then take the step 0.
+            ended = StepReport(fb.ended_episode, fb.ended_step, stream.target,
+                               from_point(fb.ended_point_mass), fb.ended_reward,
+                               bool(fb.ended_terminal), bool(fb.ended_truncated),
+                               float(fb.ended_distance), bool(fb.ended_terminal))
+            out = self.driver.handle(s.index, ended)
+            if out.kind == END:
+                self.ended_from_copy += 1
+                self.on_episode_end(s, out.end)
         report = StepReport(fb.episode, fb.step, from_point(fb.target).astype(np.float32),
                             from_point(fb.point_mass), fb.reward, bool(fb.terminal),
                             bool(fb.truncated), float(fb.distance), bool(fb.terminal))
@@ -310,7 +327,7 @@ class NafAgentNode(Node):
         stats = {'steps': steps, 'total_steps': self.agent.total_steps, 'wall_s': wall,
                  'steps_per_s': steps / max(wall, 1e-9), 'simulators': len(self.links),
                  'updates': self.agent.updates, 'episodes': self.agent.episodes,
-                 'faults': self.driver.faults}
+                 'faults': self.driver.faults, 'episodes_ended_from_copy': self.ended_from_copy}
         (self.run_dir / 'training.json').write_text(json.dumps(stats, indent=2))
 
     def finish_training(self):
@@ -363,8 +380,9 @@ class NafAgentNode(Node):
         return float(s.layout.success_threshold)
 
     def publish_diagnostics(self):
-        counts = {**self.refused.counts, **{f'faults_{k}': v for k, v in
-                                            self.driver.faults.items()}}
+        counts = {**self.refused.counts, 'episodes_ended_from_copy': self.ended_from_copy,
+                  **{f'faults_{k}': v for k, v in self.driver.faults.items()
+                     if not isinstance(v, list)}}
         pinned = ', '.join(f"{s.namespace or '/'}: {s.layout.env_name}" for s in self.links
                            if s.layout is not None) or 'no layout yet'
         status = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.get_fully_qualified_name(),
@@ -411,7 +429,7 @@ class NafAgentNode(Node):
 
 def main():
     run_node(NafAgentNode, 'naf_agent_node', lambda node: node.driver.finished,
-             (ConfigError, CheckpointError, ValueError))
+             (ConfigError, CheckpointError, ValueError, ParameterException))
 
 
 if __name__ == '__main__':

@@ -1,4 +1,5 @@
-"""muscle_naf_bringup: start the stack's nodes as separate processes (ros2 launch stand-in).
+"""muscle_naf_bringup: start the stack's nodes as separate processes (ros2 launch stand-in;
+the processes and their parameters are muscle_naf.stack's, which launch/train.launch.py uses too).
 
     muscle_naf_bringup train --env point2d_6 --steps 60000
     muscle_naf_bringup evaluate --env point2d_6 --checkpoint runs/x/checkpoint_final.pt
@@ -19,7 +20,7 @@ train mode resuming from <run>/checkpoint_latest.pt (or checkpoint_previous.pt).
 from __future__ import annotations
 
 import argparse
-import datetime
+import dataclasses
 import json
 import os
 import pathlib
@@ -29,14 +30,11 @@ import sys
 import threading
 import time
 
+from muscle_naf import stack
 from muscle_naf.isolation import claim_domain_id
+from muscle_naf.stack import STOP_GRACE_S, StackOptions, share_dir
 
-STOP_GRACE_S = 15.0
-
-
-def share_dir() -> pathlib.Path:
-    from ament_index_python.packages import get_package_share_directory
-    return pathlib.Path(get_package_share_directory('muscle_naf'))
+DEFAULTS = StackOptions()
 
 
 def executable(name: str) -> str:
@@ -51,7 +49,7 @@ class BringupError(Exception):
 
 def params_file(env: str) -> pathlib.Path:
     """The sim node's params file for an environment id, or a path given directly."""
-    path = pathlib.Path(env if env.endswith('.yaml') else share_dir() / 'config' / f'{env}.yaml')
+    path = stack.sim_params_path(env)
     if not path.is_file():
         known = sorted(p.stem for p in (share_dir() / 'config').glob('point*.yaml'))
         raise BringupError(f'no params file for env {env!r} ({path}); known: {", ".join(known)}')
@@ -94,34 +92,51 @@ def check_sim_params(path: pathlib.Path):
         raise BringupError(f'{path}: layout {env!r}: {err}') from None
 
 
+def stack_options(args) -> StackOptions:
+    """The parsed command line as the stack's options (muscle_naf.stack)."""
+    return StackOptions(mode=args.mode, env=args.env, steps=args.steps,
+                        eval_episodes=args.eval_episodes, seed=args.seed, num_sims=args.num_sims,
+                        record=not args.no_record, record_split=args.record_split,
+                        episodes_per_bag=args.episodes_per_bag, checkpoint=args.checkpoint,
+                        agent_config=args.agent_config, overrides=list(args.set),
+                        run_dir=args.run_dir)
+
+
 def check_args(args):
+    """check_options() plus the bringup's own options."""
+    if not 0 <= args.domain_id <= 101:
+        raise BringupError(f'--domain-id {args.domain_id}: must be in 1..101 (0: a free one)')
+    if args.max_restarts < 0:
+        raise BringupError(f'--max-restarts {args.max_restarts}: must be >= 0')
+    return check_options(stack_options(args))
+
+
+def check_options(opts: StackOptions):
     """Numbers in range, files present and usable. Returns (sim params, agent config path,
-    layout). Raises BringupError before anything is started."""
+    layout). Raises BringupError before anything is started (also used by the launch file)."""
     def need(cond, text):
         if not cond:
             raise BringupError(text)
-    need(args.steps >= 0, f'--steps {args.steps}: must be >= 0')
-    need(args.eval_episodes >= 0, f'--eval-episodes {args.eval_episodes}: must be >= 0')
-    need(1 <= args.num_sims <= 64, f'--num-sims {args.num_sims}: must be in 1..64')
-    need(0 <= args.seed <= 2**31 - 1 - args.num_sims, f'--seed {args.seed}: must be in 0..2^31-65')
-    need(0 <= args.domain_id <= 101, f'--domain-id {args.domain_id}: must be in 1..101 (0: a free one)')
-    need(args.max_restarts >= 0, f'--max-restarts {args.max_restarts}: must be >= 0')
-    need(args.episodes_per_bag >= 1, f'--episodes-per-bag {args.episodes_per_bag}: must be >= 1')
-    need(args.mode == 'train' or args.checkpoint, f'{args.mode} needs --checkpoint')
-    sim_params = params_file(args.env)
+    need(opts.steps >= 0, f'--steps {opts.steps}: must be >= 0')
+    need(opts.eval_episodes >= 0, f'--eval-episodes {opts.eval_episodes}: must be >= 0')
+    need(1 <= opts.num_sims <= 64, f'--num-sims {opts.num_sims}: must be in 1..64')
+    need(0 <= opts.seed <= 2**31 - 1 - opts.num_sims, f'--seed {opts.seed}: must be in 0..2^31-65')
+    need(opts.episodes_per_bag >= 1, f'--episodes-per-bag {opts.episodes_per_bag}: must be >= 1')
+    need(opts.mode == 'train' or opts.checkpoint, f'{opts.mode} needs --checkpoint')
+    sim_params = params_file(opts.env)
     layout = check_sim_params(sim_params)
-    agent_config = args.agent_config or str(share_dir() / 'config' / 'agent.yaml')
+    agent_config = stack.agent_config_path(opts)
     need(pathlib.Path(agent_config).is_file(), f'agent config not found: {agent_config}')
     from naf_agent_node.config import ConfigError, load_agent_config
     try:
-        load_agent_config(agent_config, args.set)
+        load_agent_config(agent_config, opts.overrides)
     except ConfigError as err:
         raise BringupError(str(err)) from None
-    if args.checkpoint:
+    if opts.checkpoint:
         from naf_agent_node.checkpoints import CheckpointError, load_with_fallback, read_checkpoint
         try:
             st, used, _ = load_with_fallback(
-                args.checkpoint, fallback=args.mode == 'train', load=read_checkpoint,
+                opts.checkpoint, fallback=opts.mode == 'train', load=read_checkpoint,
                 warn=lambda text: print(f'muscle_naf_bringup: warning: {text}'))
         except CheckpointError as err:
             raise BringupError(str(err)) from None
@@ -188,12 +203,12 @@ class Process:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog='muscle_naf_bringup', description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('mode', choices=['train', 'evaluate', 'act'])
-    ap.add_argument('--env', default='point2d_6', help='environment id or sim params file')
-    ap.add_argument('--steps', type=int, default=60000, help='train: environment steps')
-    ap.add_argument('--eval-episodes', type=int, default=500)
-    ap.add_argument('--seed', type=int, default=0)
-    ap.add_argument('--num-sims', type=int, default=1,
+    ap.add_argument('mode', choices=stack.MODES)
+    ap.add_argument('--env', default=DEFAULTS.env, help='environment id or sim params file')
+    ap.add_argument('--steps', type=int, default=DEFAULTS.steps, help='train: environment steps')
+    ap.add_argument('--eval-episodes', type=int, default=DEFAULTS.eval_episodes)
+    ap.add_argument('--seed', type=int, default=DEFAULTS.seed)
+    ap.add_argument('--num-sims', type=int, default=DEFAULTS.num_sims,
                     help='simulator nodes (namespaces env_0..env_k-1) feeding one agent')
     ap.add_argument('--checkpoint', default='', help='evaluate/act: checkpoint; train: resume')
     ap.add_argument('--agent-config', default='', help='agent YAML (default config/agent.yaml)')
@@ -201,28 +216,28 @@ def build_parser() -> argparse.ArgumentParser:
                     help='agent config override (repeatable)')
     ap.add_argument('--run-dir', default='', help='run folder (default runs/<mode>_<env>_<time>)')
     ap.add_argument('--no-record', action='store_true', help='do not start episode_recorder')
-    # A trained agent ends an episode every 1-5 steps (~100 episodes/s): a bag per episode
-    # is more files than the recorder can open and close, so runs group episodes by default.
-    ap.add_argument('--record-split', choices=['episode', 'episodes', 'run'], default='episodes',
-                    help='recorder bag split (default: episodes, see --episodes-per-bag)')
-    ap.add_argument('--episodes-per-bag', type=int, default=200,
-                    help='episodes per bag with --record-split episodes (default 200)')
+    ap.add_argument('--record-split', choices=stack.RECORD_SPLITS, default=DEFAULTS.record_split,
+                    help=f'recorder bag split (default: {DEFAULTS.record_split}, see '
+                         '--episodes-per-bag)')
+    ap.add_argument('--episodes-per-bag', type=int, default=DEFAULTS.episodes_per_bag,
+                    help='episodes per bag with --record-split episodes '
+                         f'(default {DEFAULTS.episodes_per_bag})')
     ap.add_argument('--domain-id', type=int, default=0, help='ROS_DOMAIN_ID (default: a free one)')
     ap.add_argument('--network', action='store_true',
                     help='keep the environment\'s ROS_DOMAIN_ID / discovery range (multi-machine)')
     ap.add_argument('--quiet', action='store_true', help='do not echo the agent\'s log')
-    ap.add_argument('--max-restarts', type=int, default=5,
-                    help='restarts of a simulator, recorder or agent that died, each (default 5)')
+    ap.add_argument('--max-restarts', type=int, default=stack.MAX_RESTARTS,
+                    help='restarts of a simulator, recorder or agent that died, each '
+                         f'(default {stack.MAX_RESTARTS})')
     return ap
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    opts = stack_options(args)
     try:
-        sim_params, agent_config, _ = check_args(args)
-        env_name = pathlib.Path(args.env).stem
-        stamp = datetime.datetime.now().strftime('%Y%m%d_%H%M%S')
-        run_dir = pathlib.Path(args.run_dir or f'runs/{args.mode}_{env_name}_{stamp}').resolve()
+        check_args(args)
+        run_dir = stack.run_folder(opts)
         try:
             (run_dir / 'logs' / 'ros').mkdir(parents=True, exist_ok=True)
         except OSError as err:
@@ -235,42 +250,21 @@ def main(argv=None) -> int:
         domain = claim_domain_id(args.domain_id or None)
     else:
         domain = int(os.environ.get('ROS_DOMAIN_ID', '0'))
-    # rcl's file logging goes to the run folder, not ~/.ros/log.
-    env = dict(os.environ, PYTHONUNBUFFERED='1', ROS_LOG_DIR=str(run_dir / 'logs' / 'ros'))
-    print(f'muscle_naf_bringup: {args.mode} {env_name}, ROS_DOMAIN_ID={domain}'
+    env = dict(os.environ, **stack.node_env(run_dir))
+    print(f'muscle_naf_bringup: {args.mode} {stack.env_name(args.env)}, ROS_DOMAIN_ID={domain}'
           f"{'' if args.network else ' (loopback only)'}, run folder {run_dir}")
 
-    namespaces = [f'env_{i}' for i in range(args.num_sims)] if args.num_sims > 1 else ['']
+    def start(spec, append=False):
+        return Process(spec.label, [executable(spec.executable), *spec.ros_args()], env,
+                       run_dir / 'logs', echo=spec.label == 'agent' and not args.quiet,
+                       append=append)
+
     procs: list[Process] = []
     try:
-        if not args.no_record:  # one recorder per namespace, first: it misses nothing
-            for i, ns in enumerate(namespaces):
-                rec = ['--ros-args', '-p', f'output_dir:={run_dir / "bags" / (ns or "env")}',
-                       '-p', f'run_name:={run_dir.name}', '-p', f'split:={args.record_split}',
-                       '-p', f'episodes_per_bag:={args.episodes_per_bag}']
-                if ns:
-                    rec += ['-r', f'__ns:=/{ns}']
-                procs.append(Process(f'recorder{i}', [executable('episode_recorder'), *rec], env,
-                                     run_dir / 'logs'))
-        for i, ns in enumerate(namespaces):
-            ros = ['--ros-args', '--params-file', str(sim_params), '-p', f'seed:={args.seed + i}',
-                   '-p', 'mode:=lockstep']
-            if ns:
-                ros += ['-r', f'__ns:=/{ns}']
-            procs.append(Process(f'sim{i}', [executable('muscle_sim_node'), *ros], env,
-                                 run_dir / 'logs'))
-        agent_ros = ['--ros-args', '-p', f'mode:={args.mode}', '-p', f'config:={agent_config}',
-                     '-p', f'run_dir:={run_dir}', '-p', f'seed:={args.seed}',
-                     '-p', f'train_steps:={args.steps}',
-                     '-p', f'eval_episodes:={args.eval_episodes}',
-                     '-p', 'env_namespaces:=' + json.dumps(namespaces),
-                     '-p', f'excitation_subscribers:={1 if args.no_record else 2}']
-        if args.set:
-            agent_ros += ['-p', 'overrides:=' + json.dumps(args.set)]
-        first_checkpoint = ['-p', f'checkpoint:={pathlib.Path(args.checkpoint).resolve()}'] \
-            if args.checkpoint else []
-        agent = Process('agent', [executable('naf_agent_node'), *agent_ros, *first_checkpoint],
-                        env, run_dir / 'logs', echo=not args.quiet)
+        *others, agent_spec = stack.node_specs(opts, run_dir)
+        for spec in others:
+            procs.append(start(spec))
+        agent = start(agent_spec)
         procs.append(agent)
         restarts: dict[str, int] = {}
         while True:
@@ -280,20 +274,21 @@ def main(argv=None) -> int:
                 if code in (0, 2) or restarts.get('agent', 0) >= args.max_restarts:
                     break
                 restarts['agent'] = restarts.get('agent', 0) + 1
-                resume = first_checkpoint
+                resume = agent_spec
                 latest = run_dir / 'checkpoint_latest.pt'
                 if args.mode == 'train' and (latest.is_file() or
                                              (run_dir / 'checkpoint_previous.pt').is_file()):
-                    resume = ['-p', f'checkpoint:={latest}']  # falls back to the previous one
+                    # falls back to the previous one
+                    resume = dataclasses.replace(agent_spec, parameters={
+                        **agent_spec.parameters, 'checkpoint': str(latest)})
                 print(f'muscle_naf_bringup: agent exited with code {code}; restarting it '
                       f'({restarts["agent"]}/{args.max_restarts})'
-                      + (f', resuming from {latest}' if resume and resume != first_checkpoint
-                         else ''), flush=True)
+                      + (f', resuming from {latest}' if resume is not agent_spec else ''),
+                      flush=True)
                 agent.thread.join(timeout=2)
                 agent.log.close()
                 old_agent = agent
-                agent = Process('agent', [executable('naf_agent_node'), *agent_ros, *resume], env,
-                                run_dir / 'logs', echo=not args.quiet, append=True)
+                agent = start(resume, append=True)
                 procs[procs.index(old_agent)] = agent
                 continue
             for k, p in enumerate(procs):

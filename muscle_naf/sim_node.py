@@ -20,6 +20,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from rclpy.event_handler import PublisherEventCallbacks
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import ColorRGBA, Float64MultiArray
@@ -136,12 +137,13 @@ class MuscleSimNode(Node):
             f'control period {self.layout.control_period} s, d_thres {self.layout.success_threshold} m')
 
     # --- episode flow -------------------------------------------------------------------
-    def start_episode(self, target, at_rest: bool | None = None):
-        """at_rest None: the point mass returns to rest as reset_point_mass says."""
+    def start_episode(self, target, at_rest: bool | None = None, ended=None):
+        """at_rest None: the point mass returns to rest as reset_point_mass says. ended: the
+        last step of the episode that just ended, repeated in this episode's step 0."""
         if self.pending_threshold is not None:  # never change the rule mid-episode
             self.task.set_success_threshold(self.pending_threshold)
             self.pending_threshold = None
-        self.publish_result(self.task.reset(target, reset_point_mass=at_rest))
+        self.publish_result(self.task.reset(target, reset_point_mass=at_rest), ended)
         self.counts['episodes'] += 1
 
     def advance(self, excitation: np.ndarray):
@@ -158,15 +160,20 @@ class MuscleSimNode(Node):
         self.counts['steps'] += 1
         self.publish_result(result)
         if result.terminal or result.truncated:  # the next episode starts by itself
-            self.start_episode(None)
+            self.start_episode(None, ended=result)
 
-    def publish_result(self, r):
+    def publish_result(self, r, ended=None):
         msg = StepFeedback(episode=r.episode, step=r.step, target=to_point(r.target),
                            point_mass=to_point(r.point_mass), distance=float(r.distance),
                            reward=float(r.reward), terminal=bool(r.terminal),
                            truncated=bool(r.truncated),
                            excitation=np.asarray(r.excitation, np.float32).tolist(),
                            muscle_force=np.asarray(r.muscle_force, np.float32).tolist())
+        if ended is not None:
+            msg.ended_episode, msg.ended_step = ended.episode, ended.step
+            msg.ended_point_mass = to_point(ended.point_mass)
+            msg.ended_distance, msg.ended_reward = float(ended.distance), float(ended.reward)
+            msg.ended_terminal, msg.ended_truncated = bool(ended.terminal), bool(ended.truncated)
         msg.header.frame_id = FRAME_ID
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_feedback.publish(msg)
@@ -355,9 +362,14 @@ def main(args=None):
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (LayoutError, ValueError) as err:  # bad configuration: one clear line, exit 2
+    except (LayoutError, ValueError, ParameterException) as err:  # bad configuration: exit 2
         print(f'muscle_sim_node: {err}', flush=True)
         raise SystemExit(2)
+    except RuntimeError:
+        # rclpy's take raises once the context is shut down under it (a second signal
+        # during the spin's last wait): a normal stop, not a crash
+        if rclpy.ok():
+            raise
     finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)   # a second signal: no traceback
         signal.signal(signal.SIGTERM, signal.SIG_IGN)

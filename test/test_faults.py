@@ -267,10 +267,42 @@ def test_lockstep_training_completes_episodes_with_lost_messages(tmp_path):
     assert all(int(r[3]) == EPISODE_STEPS or r[6] == '1' for r in rows), rows
     stats = json.loads((run / 'training.json').read_text())
     assert stats['total_steps'] >= 300
-    # Only a lost terminal feedback costs an episode (the sim has moved on to the next one).
+    # A lost terminal feedback costs nothing either: the next episode's step 0 carries a copy
+    # of it, from which the agent closes the episode.
     print(f"\n10 % loss: {counts}; {len(rows)} episodes completed, "
+          f"{stats['episodes_ended_from_copy']} closed from the copy, "
           f"{stats['faults']['episodes_discarded']} discarded "
           f"({stats['faults']['steps_discarded']} steps), {stats['steps_per_s']:.0f} steps/s")
+    assert stats['faults']['episodes_discarded'] == 0, stats['faults']
+
+
+def test_lost_terminal_feedbacks_cost_no_episode(tmp_path):
+    """Half of the terminal feedbacks dropped (their first copy): every episode is still
+    learned, closed from the copy the next episode's step 0 carries."""
+    run = tmp_path / 'run'
+    run.mkdir()
+    sim = start_sim(tmp_path, '-r', 'step_feedback:=step_feedback_raw',
+                    '-r', 'excitation:=excitation_raw', feedback_timeout=0.5)
+    relay = Node([sys.executable, str(ROOT / 'bench' / 'soak.py'), 'relay', '--drop', '0',
+                  '--drop-terminal', '0.5', '--seed', '4'], tmp_path / 'relay.log')
+    agent = start_agent(run, '-p', 'train_steps:=400')
+    try:
+        code = agent.proc.wait(timeout=120)
+    finally:
+        agent.stop()
+        relay.stop()
+        sim.stop()
+    assert code == 0, agent.output()
+    counts = json.loads([ln for ln in relay.output().splitlines()
+                         if ln.startswith('RELAY ')][-1][6:])
+    stats = json.loads((run / 'training.json').read_text())
+    rows = episodes(run)
+    print(f"\nterminal feedbacks dropped: {counts['terminal_dropped']}; {len(rows)} episodes, "
+          f"{stats['episodes_ended_from_copy']} closed from the copy, faults {stats['faults']}")
+    assert counts['terminal_dropped'] >= 3, counts
+    assert stats['episodes_ended_from_copy'] >= counts['terminal_dropped'] - 1   # the last may
+    assert stats['faults']['episodes_discarded'] == 0, stats['faults']          # end the run
+    assert [int(r[2]) for r in rows] == list(range(len(rows)))     # every episode, in order
 
 
 def child_pids(pid):

@@ -7,9 +7,29 @@ cd "$ROOT"
 bash tools/setup.sh
 # shellcheck disable=SC1091
 source ./env.sh
+# The real ros2 CLI (test/test_ros2_cli.py): a ROS install's, or one built from the shared
+# ROS 2 sources by ros2-cli-setup.sh when this machine has them; otherwise those tests skip.
+if ! command -v ros2 >/dev/null 2>&1; then
+  R2SETUP=
+  for s in "${MUSCLE_NAF_ROS2_TOOLS_SETUP:-}" "$ROOT/../shared/tools/ros2-cli-setup.sh" \
+           /work/shared/tools/ros2-cli-setup.sh; do
+    if [ -n "$s" ] && [ -f "$s" ]; then R2SETUP="$s"; break; fi
+  done
+  if [ -z "$R2SETUP" ]; then
+    echo "tools/test.sh: no ros2 CLI and no ros2-cli-setup.sh: the ros2 CLI tests will skip"
+  elif bash "$R2SETUP" "$ROOT" "$ROOT/build/ros2tools"; then
+    # shellcheck disable=SC1091
+    source "$ROOT/build/ros2tools/activate.sh"
+  else
+    echo "tools/test.sh: $R2SETUP failed (above): the ros2 CLI tests will skip" >&2
+  fi
+fi
 export MPLBACKEND=Agg
 set +e
-python -m pytest test/ -q -p no:cacheprovider --timeout=600 "$@"
+# launch_testing's pytest plugins (on the path with the ros2 CLI) do not load under the
+# pinned pytest: keep them out; the tests run `ros2 launch` itself.
+python -m pytest test/ -q -p no:cacheprovider -p no:launch_testing -p no:launch_ros \
+  --timeout=600 "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then

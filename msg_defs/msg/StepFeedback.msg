@@ -22,3 +22,13 @@ bool truncated
 float32[] excitation
 # Muscle tensions (N, >= 0 pulls P towards the anchor) after this step, in layout order.
 float32[] muscle_force
+# At step 0 of an episode that follows one which ended (terminal or truncated): that episode's
+# last step, so a controller that lost its feedback can still close it (ended_step > 0).
+# ended_step 0: no episode ended just before this one (the first, or after a reset).
+uint32 ended_episode
+uint32 ended_step
+geometry_msgs/Point ended_point_mass
+float32 ended_distance
+float32 ended_reward
+bool ended_terminal
+bool ended_truncated

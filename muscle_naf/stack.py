@@ -1,0 +1,154 @@
+"""The stack's processes for one set of options: the single description that
+`muscle_naf_bringup` (argv for subprocesses) and `launch/train.launch.py` (launch_ros Node
+actions) both start. No rclpy import.
+
+    opts = StackOptions(mode='train', env='point2d_6', steps=2000)
+    run = run_folder(opts)
+    for spec in node_specs(opts, run):
+        spec.executable, spec.namespace, spec.ros_args()   # ['--ros-args', '--params-file', ...]
+
+Run folder layout: <run>/bags/<namespace or 'env'> (one recorder per simulator namespace),
+<run>/logs/ros (ROS_LOG_DIR of every node), checkpoints, CSV and JSON files of the agent.
+"""
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import pathlib
+
+MODES = ('train', 'evaluate', 'act')
+RECORD_SPLITS = ('episode', 'episodes', 'run')
+STOP_GRACE_S = 15.0   # after SIGINT, how long a node may take to stop (checkpoint, bags)
+MAX_RESTARTS = 5      # restarts of a simulator or recorder (and, in the bringup, the agent)
+
+
+@dataclasses.dataclass
+class StackOptions:
+    mode: str = 'train'            # the agent's: train | evaluate | act
+    env: str = 'point2d_6'         # environment id (config/<env>.yaml) or a sim params file
+    steps: int = 60000             # train: environment steps
+    eval_episodes: int = 500
+    seed: int = 0                  # the agent's; simulator i gets seed + i
+    num_sims: int = 1              # simulators in namespaces env_0..env_k-1 (one: no namespace)
+    record: bool = True            # one episode_recorder per simulator namespace
+    # A trained agent ends an episode every 1-5 steps (~100 episodes/s): a bag per episode
+    # is more files than the recorder can open and close, so runs group episodes by default.
+    record_split: str = 'episodes'
+    episodes_per_bag: int = 200
+    checkpoint: str = ''           # evaluate/act: required; train: resume from it
+    agent_config: str = ''         # '' = the installed config/agent.yaml
+    overrides: list = dataclasses.field(default_factory=list)   # agent config key=value
+    run_dir: str = ''              # '' = runs/<mode>_<env>_<time> below the working directory
+
+
+@dataclasses.dataclass(frozen=True)
+class NodeSpec:
+    """One process of the stack: executable of package muscle_naf and its ROS arguments."""
+    label: str          # recorder<i>, sim<i>, agent (the bringup's log file <run>/logs/<label>.log)
+    executable: str
+    namespace: str = ''
+    params_file: str = ''
+    parameters: dict = dataclasses.field(default_factory=dict)
+
+    def ros_args(self) -> list:
+        """`--ros-args ...` as `ros2 run muscle_naf <executable>` takes them."""
+        remap = ['-r', f'__ns:=/{self.namespace}'] if self.namespace else []
+        return ['--ros-args', *self.parameter_args(), *remap]
+
+    def parameter_args(self) -> list:
+        """The params file, then one `-p name:=value` per parameter. Values are written as
+        JSON (a YAML subset): a string stays a string whatever it looks like."""
+        args = ['--params-file', self.params_file] if self.params_file else []
+        for name, value in self.parameters.items():
+            args += ['-p', f'{name}:={json.dumps(value, ensure_ascii=False)}']
+        return args
+
+
+def share_dir() -> pathlib.Path:
+    from ament_index_python.packages import get_package_share_directory
+    return pathlib.Path(get_package_share_directory('muscle_naf'))
+
+
+def env_name(env: str) -> str:
+    return pathlib.Path(env).stem
+
+
+def sim_params_path(env: str) -> pathlib.Path:
+    """The sim node's params file for an environment id, or a path given directly."""
+    return pathlib.Path(env if env.endswith('.yaml') else share_dir() / 'config' / f'{env}.yaml')
+
+
+def agent_config_path(opts: StackOptions) -> str:
+    return opts.agent_config or str(share_dir() / 'config' / 'agent.yaml')
+
+
+def run_folder(opts: StackOptions, now: datetime.datetime | None = None) -> pathlib.Path:
+    """The run folder, absolute (default runs/<mode>_<env>_<YYYYmmdd_HHMMSS>)."""
+    stamp = (now or datetime.datetime.now()).strftime('%Y%m%d_%H%M%S')
+    return pathlib.Path(opts.run_dir or f'runs/{opts.mode}_{env_name(opts.env)}_{stamp}').resolve()
+
+
+def namespaces(opts: StackOptions) -> list:
+    return [f'env_{i}' for i in range(opts.num_sims)] if opts.num_sims > 1 else ['']
+
+
+def node_env(run: pathlib.Path) -> dict:
+    """Environment variables every node gets: rcl's file logs in the run folder."""
+    return {'PYTHONUNBUFFERED': '1', 'ROS_LOG_DIR': str(run / 'logs' / 'ros')}
+
+
+def node_specs(opts: StackOptions, run: pathlib.Path) -> list:
+    """Recorders first (they miss nothing), then the simulators, the agent last."""
+    run = pathlib.Path(run)
+    ns_list = namespaces(opts)
+    specs = []
+    if opts.record:
+        for i, ns in enumerate(ns_list):
+            specs.append(NodeSpec(f'recorder{i}', 'episode_recorder', ns, parameters={
+                'output_dir': str(run / 'bags' / (ns or 'env')), 'run_name': run.name,
+                'split': opts.record_split, 'episodes_per_bag': opts.episodes_per_bag}))
+    sim_params = str(sim_params_path(opts.env))
+    for i, ns in enumerate(ns_list):
+        specs.append(NodeSpec(f'sim{i}', 'muscle_sim_node', ns, sim_params,
+                              {'seed': opts.seed + i, 'mode': 'lockstep'}))
+    agent = {'mode': opts.mode, 'config': agent_config_path(opts), 'run_dir': str(run),
+             'seed': opts.seed, 'train_steps': opts.steps, 'eval_episodes': opts.eval_episodes,
+             'env_namespaces': ns_list, 'excitation_subscribers': 2 if opts.record else 1}
+    if opts.overrides:
+        agent['overrides'] = list(opts.overrides)
+    if opts.checkpoint:
+        agent['checkpoint'] = str(pathlib.Path(opts.checkpoint).resolve())
+    specs.append(NodeSpec('agent', 'naf_agent_node', parameters=agent))
+    return specs
+
+
+def options_from_strings(values: dict) -> StackOptions:
+    """StackOptions from launch-argument strings (missing or '' keys keep the default);
+    `overrides` is whitespace-separated key=value items. Raises ValueError."""
+    opts = StackOptions()
+    for f in dataclasses.fields(StackOptions):
+        text = values.get(f.name, '')
+        if text == '':
+            continue
+        default = getattr(opts, f.name)
+        if isinstance(default, bool):
+            if text.lower() not in ('true', 'false', '1', '0'):
+                raise ValueError(f'{f.name}:={text}: expected true or false')
+            value = text.lower() in ('true', '1')
+        elif isinstance(default, int):
+            try:
+                value = int(text)
+            except ValueError:
+                raise ValueError(f'{f.name}:={text}: expected an integer') from None
+        elif isinstance(default, list):
+            value = text.split()
+        else:
+            value = text
+        setattr(opts, f.name, value)
+    if opts.mode not in MODES:
+        raise ValueError(f'mode:={opts.mode}: expected one of {", ".join(MODES)}')
+    if opts.record_split not in RECORD_SPLITS:
+        raise ValueError(f'record_split:={opts.record_split}: expected one of '
+                         f'{", ".join(RECORD_SPLITS)}')
+    return opts
