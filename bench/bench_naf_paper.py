@@ -11,10 +11,14 @@
 
 NAF uses config/agent.yaml (one hyper-parameter set for all envs; ``--set`` to deviate, which
 is then recorded). SAC/TD3 are Stable-Baselines3 defaults (MlpPolicy, one gradient step per
-env step; bench/requirements-bench.txt). Every ``--eval-every`` steps a quick evaluation
-(``--quick-episodes``, noise off, the env's own d_thres) gives the RMSE curve and "env steps to
-reach the paper's figure"; the final evaluation uses ``--eval-episodes`` (500) episodes with
-the same seeds for every algorithm. Distances are reported in mm.
+env step; SB3 is a pinned test dependency in requirements.txt). Every ``--eval-every`` steps a
+quick evaluation (``--quick-episodes``, noise off, the env's own d_thres) gives the RMSE curve
+and "env steps to reach the paper's figure"; the final evaluation uses ``--eval-episodes``
+(500) episodes with the same seeds for every algorithm. Distances are reported in mm.
+
+--env takes what naf_agent_node.train takes (envutil.make_env): an env id, a layout YAML path or
+a layout name on $MUSCLE_NAF_LAYOUT_PATH (a muscle layout env: distances are in metres). A bad
+env, or SAC/TD3 without Stable-Baselines3 installed: one line on stderr, exit code 2.
 """
 from __future__ import annotations
 
@@ -96,19 +100,11 @@ def run_sb3(args, env, eval_env):
         kw['action_noise'] = NormalActionNoise(np.zeros(n), 0.1 * np.ones(n))
     import gymnasium as gym
 
-    class _InfoRename(gym.Wrapper):
-        # our info['episode'] is an int; SB3 reads info['episode'] as Monitor's dict
-        def step(self, action):
-            o, r, te, tr, info = self.env.step(action)
-            info = dict(info)
-            info['episode_index'] = info.pop('episode', None)
-            return o, r, te, tr, info
-
     # Same observations as NAF sees: the box mapped to [-1, 1] (NAF does this inside the
     # agent, obs_normalize; raw targets in metres are |s| <= 0.05 and starve any MLP).
     lo, hi = env.observation_space.low, env.observation_space.high
     centre, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
-    train_env = gym.wrappers.RescaleObservation(_InfoRename(env), -1.0, 1.0)
+    train_env = gym.wrappers.RescaleObservation(env, -1.0, 1.0)
     model = algo('MlpPolicy', train_env, seed=args.seed, verbose=0, device='cpu', **kw)
     curve = []
     state = {'train_wall': 0.0, 't0': None}
@@ -190,6 +186,11 @@ def report(paths=None):
     return '\n'.join(lines)
 
 
+def fail(message: str):
+    print(f'bench_naf_paper: error: {message}', file=sys.stderr)
+    sys.exit(2)
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument('--algo', choices=['naf', 'sac', 'td3', 'static', 'random'])
@@ -211,8 +212,20 @@ def main():
         return
     if args.algo is None:
         p.error('--algo is required (or --report)')
-    from naf_agent_node.envutil import make_env
-    env, eval_env = make_env(args.env), make_env(args.env)
+    if args.algo in ('sac', 'td3'):
+        try:
+            import stable_baselines3  # noqa: F401
+        except ImportError:
+            fail(f'--algo {args.algo} needs stable-baselines3: bash tools/setup.sh --bench')
+    from naf_agent_node.envutil import EnvError, env_label, make_env
+    try:
+        env, eval_env = make_env(args.env), make_env(args.env)
+    except EnvError as e:
+        fail(str(e))
+    if getattr(eval_env.unwrapped, 'layout', None) is None:
+        fail(f'{args.env!r} is not a muscle layout env (this benchmark reports final distances '
+             f'in mm)')
+    label = env_label(eval_env, args.env)
     t = time.perf_counter()
     res = {'naf': run_naf, 'sac': run_sb3, 'td3': run_sb3, 'static': run_static,
            'random': run_random}[args.algo](args, env, eval_env)
@@ -221,10 +234,11 @@ def main():
                 'paper_rmse_mm': PAPER_RMSE_MM.get(args.env), 'total_wall_s': time.perf_counter() - t,
                 'command': ' '.join(sys.argv)})
     if 'curve' in res:
-        res['steps_to_paper'], res['wall_to_paper_s'] = steps_to_reach(res['curve'],
-                                                                       PAPER_RMSE_MM[args.env])
+        paper = PAPER_RMSE_MM.get(args.env)
+        res['steps_to_paper'], res['wall_to_paper_s'] = (steps_to_reach(res['curve'], paper)
+                                                         if paper else (None, None))
         res['steps_to_1mm'], _ = steps_to_reach(res['curve'], 1.0)
-    name = args.out or str(RESULTS / f"{args.env}_{args.algo}{'_' + args.tag if args.tag else ''}"
+    name = args.out or str(RESULTS / f"{label}_{args.algo}{'_' + args.tag if args.tag else ''}"
                                       f"_s{args.seed}.json")
     res['file'] = pathlib.Path(name).name
     pathlib.Path(name).parent.mkdir(parents=True, exist_ok=True)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import os
 import pathlib
 import secrets
 import time
@@ -348,6 +349,8 @@ class NafAgentNode(Node):
     def write_plots(self):
         """learning_curve.png (train mode), error_histogram.png, trajectories.png in run_dir,
         as the in-process trainer writes them. A plot that fails is logged, not fatal."""
+        # matplotlib's font cache and config in the run folder, not in the user's home
+        os.environ.setdefault('MPLCONFIGDIR', str(self.run_dir.resolve() / 'logs' / 'matplotlib'))
         from naf_agent_node import plots
         first = next((s for s in self.links if s.layout is not None), None)
         if first is None:

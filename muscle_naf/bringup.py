@@ -32,7 +32,7 @@ import time
 
 from muscle_naf import stack
 from muscle_naf.isolation import claim_domain_id
-from muscle_naf.stack import STOP_GRACE_S, StackOptions, share_dir
+from muscle_naf.stack import STOP_GRACE_S, StackOptions
 
 DEFAULTS = StackOptions()
 
@@ -47,13 +47,20 @@ class BringupError(Exception):
     """A problem found before any node started (one line; exit code 2)."""
 
 
-def params_file(env: str) -> pathlib.Path:
-    """The sim node's params file for an environment id, or a path given directly."""
-    path = stack.sim_params_path(env)
-    if not path.is_file():
-        known = sorted(p.stem for p in (share_dir() / 'config').glob('point*.yaml'))
-        raise BringupError(f'no params file for env {env!r} ({path}); known: {", ".join(known)}')
-    return path
+def check_sim_source(env: str):
+    """The simulators' layout for --env (what muscle_sim_node will load), checked."""
+    from muscle_sim_node.layout import LayoutError, load_layout
+    params, extra = stack.sim_source(env)
+    if params:
+        if not pathlib.Path(params).is_file():
+            raise BringupError(f'{params}: no such file (a layout or a sim params file)')
+        return params, check_sim_params(pathlib.Path(params))
+    try:
+        return '', load_layout(extra['env'])
+    except LayoutError as err:
+        raise BringupError(str(err)) from None
+    except (TypeError, ValueError) as err:
+        raise BringupError(f'env {env!r}: {err}') from None
 
 
 SIM_OVERRIDES = ('control_period', 'max_episode_steps', 'success_threshold')
@@ -123,8 +130,7 @@ def check_options(opts: StackOptions):
     need(0 <= opts.seed <= 2**31 - 1 - opts.num_sims, f'--seed {opts.seed}: must be in 0..2^31-65')
     need(opts.episodes_per_bag >= 1, f'--episodes-per-bag {opts.episodes_per_bag}: must be >= 1')
     need(opts.mode == 'train' or opts.checkpoint, f'{opts.mode} needs --checkpoint')
-    sim_params = params_file(opts.env)
-    layout = check_sim_params(sim_params)
+    sim_params, layout = check_sim_source(opts.env)
     agent_config = stack.agent_config_path(opts)
     need(pathlib.Path(agent_config).is_file(), f'agent config not found: {agent_config}')
     from naf_agent_node.config import ConfigError, load_agent_config
@@ -204,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog='muscle_naf_bringup', description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('mode', choices=stack.MODES)
-    ap.add_argument('--env', default=DEFAULTS.env, help='environment id or sim params file')
+    ap.add_argument('--env', default=DEFAULTS.env, help='environment id, layout YAML path or name, or a sim params file')
     ap.add_argument('--steps', type=int, default=DEFAULTS.steps, help='train: environment steps')
     ap.add_argument('--eval-episodes', type=int, default=DEFAULTS.eval_episodes)
     ap.add_argument('--seed', type=int, default=DEFAULTS.seed)

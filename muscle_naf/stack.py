@@ -26,7 +26,7 @@ MAX_RESTARTS = 5      # restarts of a simulator or recorder (and, in the bringup
 @dataclasses.dataclass
 class StackOptions:
     mode: str = 'train'            # the agent's: train | evaluate | act
-    env: str = 'point2d_6'         # environment id (config/<env>.yaml) or a sim params file
+    env: str = 'point2d_6'         # env id, layout YAML path or name, or a sim params file
     steps: int = 60000             # train: environment steps
     eval_episodes: int = 500
     seed: int = 0                  # the agent's; simulator i gets seed + i
@@ -74,9 +74,30 @@ def env_name(env: str) -> str:
     return pathlib.Path(env).stem
 
 
-def sim_params_path(env: str) -> pathlib.Path:
-    """The sim node's params file for an environment id, or a path given directly."""
-    return pathlib.Path(env if env.endswith('.yaml') else share_dir() / 'config' / f'{env}.yaml')
+def is_params_file(path: pathlib.Path) -> bool:
+    """A ROS params file (a section with ros__parameters), as opposed to a layout YAML."""
+    import yaml
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError):
+        return path.suffix == '.yaml'   # unreadable: the bringup's check says why
+    return isinstance(data, dict) and any(isinstance(v, dict) and 'ros__parameters' in v
+                                          for v in data.values())
+
+
+def sim_source(env: str) -> tuple:
+    """(params file, parameters) that make the simulators run `env`: a sim params file given
+    as a path; an environment id with a shipped params file (config/<env>.yaml); otherwise a
+    layout, passed as the node's `env` parameter: a layout YAML path (made absolute), or a
+    name the node resolves (muscle_sim_node.layout: $MUSCLE_NAF_LAYOUT_PATH, then the
+    shipped layouts)."""
+    path = pathlib.Path(env)
+    if path.suffix == '.yaml' and (not path.is_file() or is_params_file(path)):
+        return str(path.resolve()), {}
+    shipped = share_dir() / 'config' / f'{env}.yaml'
+    if path.suffix != '.yaml' and shipped.is_file():
+        return str(shipped), {}
+    return '', {'env': str(path.resolve()) if path.suffix == '.yaml' else env}
 
 
 def agent_config_path(opts: StackOptions) -> str:
@@ -108,10 +129,10 @@ def node_specs(opts: StackOptions, run: pathlib.Path) -> list:
             specs.append(NodeSpec(f'recorder{i}', 'episode_recorder', ns, parameters={
                 'output_dir': str(run / 'bags' / (ns or 'env')), 'run_name': run.name,
                 'split': opts.record_split, 'episodes_per_bag': opts.episodes_per_bag}))
-    sim_params = str(sim_params_path(opts.env))
+    sim_params, sim_extra = sim_source(opts.env)
     for i, ns in enumerate(ns_list):
         specs.append(NodeSpec(f'sim{i}', 'muscle_sim_node', ns, sim_params,
-                              {'seed': opts.seed + i, 'mode': 'lockstep'}))
+                              {**sim_extra, 'seed': opts.seed + i, 'mode': 'lockstep'}))
     agent = {'mode': opts.mode, 'config': agent_config_path(opts), 'run_dir': str(run),
              'seed': opts.seed, 'train_steps': opts.steps, 'eval_episodes': opts.eval_episodes,
              'env_namespaces': ns_list, 'excitation_subscribers': 2 if opts.record else 1}

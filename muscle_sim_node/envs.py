@@ -1,8 +1,10 @@
 """Gymnasium environments over MuscleTask: the same simulator in-process (no ROS).
 
 Importing this module registers the paper's environments 'point2d_6', 'point2d_14',
-'point2d_24' and 'point3d_8' (gymnasium.make('point2d_6')). Any other layout, by env id or YAML
-path: make_env('example_ellipse_10') or MuscleEnv(layout='/path/to/layout.yaml').
+'point2d_24' and 'point3d_8' (gymnasium.make('point2d_6')). Any other layout, by layout name or
+YAML path: make_env('example_ellipse_10') or MuscleEnv(layout='/path/to/layout.yaml'), or for
+gym.make / gym.make_vec its EnvSpec, layout_spec('/path/to/layout.yaml'). A layout name is looked
+up in layout.layout_dirs() ($MUSCLE_NAF_LAYOUT_PATH first, then the shipped config/layouts).
 
 Observation: the target position (x, y, z) in m, float32 (y = 0 in 2D); the observation space
 is the anchors' bounding box (the domain lies inside the anchors' convex hull); in 2D its y
@@ -11,8 +13,11 @@ observations by the space never divides by zero. A target given through reset(op
 outside that box (the task accepts any finite target) is clipped in the observation only.
 Action: the excitations, Box [0, 1]^N float32 (values outside are clipped by the task).
 Reward, termination: task.reward; truncation at layout.max_episode_steps (not terminal).
-info: point_mass (3,), distance (m), success (bool), episode (counted from 0 at the last seeded
-reset, so that seeded runs are identical), step, muscle_force (N,), episode_time (s).
+info: point_mass (3,), distance (m), success (bool: the target was reached, the step is terminal),
+is_success (the same flag under the key Stable-Baselines3 reads at an episode's end),
+episode_index (counted from 0 at the last seeded reset, so that seeded runs are identical), step,
+muscle_force (N,), episode_time (s). No key that Gymnasium's or SB3's wrappers reserve ('episode',
+'final_info', 'final_obs', 'terminal_observation', ...) is used.
 
 reset(seed=s) is reproducible: targets come from the env's np_random, and a seeded reset always
 puts P back at rest even when the layout keeps P between episodes (reset_point_mass: false).
@@ -20,11 +25,15 @@ reset(options={'target': [x, y, z]}) fixes the target.
 """
 from __future__ import annotations
 
+import re
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.envs.registration import EnvSpec
 
-from .layout import PAPER_ENVS, Layout, load_layout, observation_box
+from .layout import PAPER_ENVS, Layout, LayoutError, load_layout, observation_box, \
+    resolve_layout_path
 from .task import MuscleTask, hindsight_observation
 
 
@@ -75,9 +84,11 @@ class MuscleEnv(gym.Env):
         return self._episode_obs.copy()
 
     def _info(self, result):
+        success = bool(result.terminal)
         return {'point_mass': result.point_mass, 'distance': result.distance,
-                'success': bool(result.terminal), 'episode': result.episode - self._first_episode,
-                'step': result.step, 'muscle_force': result.muscle_force,
+                'success': success, 'is_success': success,
+                'episode_index': result.episode - self._first_episode, 'step': result.step,
+                'muscle_force': result.muscle_force,
                 'episode_time': result.step * self.layout.control_period}
 
     def reset(self, *, seed=None, options=None):
@@ -106,11 +117,29 @@ def make_env(name_or_layout_path: str | Layout = 'point2d_6', **overrides) -> Mu
     return MuscleEnv(name_or_layout_path, **overrides)
 
 
+ENTRY_POINT = 'muscle_sim_node.envs:MuscleEnv'
+
+
+def layout_spec(name_or_path: str) -> EnvSpec | None:
+    """The EnvSpec (for gym.make / gym.make_vec) of a layout YAML path or of a layout name
+    found in layout.layout_dirs(); None when ``name_or_path`` is neither a path (no .yaml/.yml
+    suffix, no path separator, no such file) nor a layout name there. A path that does not
+    exist raises LayoutError; the file itself is read (and validated) when the env is made."""
+    text = str(name_or_path)
+    try:
+        path = resolve_layout_path(text)
+    except LayoutError as err:
+        if err.field == '<name>':
+            return None
+        raise
+    env_id = re.sub(r'[^\w.-]', '_', path.stem) or 'layout'
+    return EnvSpec(id=env_id, entry_point=ENTRY_POINT, kwargs={'layout': str(path.resolve())})
+
+
 def register_envs():
     for name in PAPER_ENVS:
         if name not in gym.registry:
-            gym.register(id=name, entry_point='muscle_sim_node.envs:MuscleEnv',
-                         kwargs={'layout': name})
+            gym.register(id=name, entry_point=ENTRY_POINT, kwargs={'layout': name})
 
 
 register_envs()

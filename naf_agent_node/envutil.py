@@ -1,4 +1,5 @@
-"""Gymnasium env helpers shared by train/evaluate/bench: creation, threshold hook, units."""
+"""Gymnasium env helpers shared by train/evaluate/bench: creation (env ids, layout paths and
+names: make_env), threshold hook, units."""
 from __future__ import annotations
 
 import importlib
@@ -19,16 +20,49 @@ def register_project_envs() -> bool:
         return False
 
 
-def make_env(env_id: str, **kwargs):
+def env_spec(name: str):
+    """What ``name`` stands for, for gym.make / gym.make_vec: a registered Gymnasium id (ours,
+    another package's, or 'module:Id-v0') as it is, else the EnvSpec of a layout YAML path or of
+    a layout name on $MUSCLE_NAF_LAYOUT_PATH or in config/layouts (muscle_sim_node.envs.
+    layout_spec). Raises EnvError for a .yaml/.yml path that does not exist."""
     import gymnasium as gym
-    register_project_envs()
+    if not register_project_envs() or name in gym.registry:
+        return name
+    from muscle_sim_node.envs import layout_spec
+    from muscle_sim_node.layout import LayoutError
     try:
-        env = gym.make(env_id, **kwargs)
+        return layout_spec(name) or name
+    except LayoutError as e:
+        if name.endswith(('.yaml', '.yml')):
+            raise EnvError(f'cannot make env {name!r}: {e}') from None
+        return name     # e.g. 'ns/Id-v0' of a namespace not registered: gym.make says so
+
+
+def make_env(name: str, **kwargs):
+    """The env for an env id, a layout YAML path or a layout name (env_spec), made with
+    gym.make(..., **kwargs) and checked to be drivable by the agent (1-D Box spaces, bounded
+    actions). Any failure (unknown id, missing or broken layout file, the env's own error)
+    raises EnvError with a one-line message."""
+    import gymnasium as gym
+    spec = env_spec(name)
+    try:
+        env = gym.make(spec, **kwargs)
     except Exception as e:  # noqa: BLE001 - gym raises many kinds for a bad id
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise EnvError(f'cannot make env {env_id!r}: {msg}') from None
-    check_env_spaces(env, env_id)
+        if isinstance(spec, str) and name not in gym.registry and register_project_envs():
+            from muscle_sim_node.layout import layout_dirs
+            msg += (f' (nor a layout YAML file or a layout name in '
+                    f'{[str(d) for d in layout_dirs()]})')
+        raise EnvError(f'cannot make env {name!r}: {msg}') from None
+    check_env_spaces(env, name)
     return env
+
+
+def env_label(env, name: str) -> str:
+    """A short file-name-safe label for an env made from ``name`` (its spec id)."""
+    import re
+    spec = getattr(env, 'spec', None)
+    return re.sub(r'[^\w.-]', '_', spec.id if spec is not None else name)
 
 
 def check_env_spaces(env, env_id: str = 'env'):
@@ -54,10 +88,10 @@ try:
     class SuccessThresholdWrapper(_gym.Wrapper):
         """Applies a (changing) success threshold d_thres to an env that reports
         ``info['distance']``: distance <= d_thres -> reward ``success_reward``, terminal,
-        ``info['success'] = True``. The wrapped env must be made with a threshold <= any value
-        used here (e.g. ``gym.make('point2d_6', success_threshold=1e-9)``): the paper's reward
-        (eq. 6) only differs between thresholds in its success branch, so every other step's
-        reward is the inner env's own.
+        ``info['success'] = info['is_success'] = True``. The wrapped env must be made with a
+        threshold <= any value used here (e.g. ``gym.make('point2d_6', success_threshold=1e-9)``):
+        the paper's reward (eq. 6) only differs between thresholds in its success branch, so
+        every other step's reward is the inner env's own.
         """
 
         def __init__(self, env, success_threshold: float, success_reward: float = 5.0):
@@ -72,7 +106,7 @@ try:
             obs, r, term, trunc, info = self.env.step(action)
             if 'distance' in info and float(info['distance']) <= self.success_threshold:
                 r, term, trunc = self.success_reward, True, False
-                info = dict(info, success=True)
+                info = dict(info, success=True, is_success=True)
             return obs, r, term, trunc, info
 except ImportError:  # pragma: no cover
     SuccessThresholdWrapper = None

@@ -1,8 +1,12 @@
 """Evaluation of a policy on a Gymnasium env: final-distance statistics, out-of-domain test.
 
 No ROS, no torch required here: a policy is any ``obs -> action`` callable (``NAFAgent`` is
-wrapped with noise off). Distances come from ``info['distance']`` (the env's unit; ours: m);
-envs without it fall back to ``-reward`` of the last step only for the summary's sake.
+wrapped with noise off). Per episode: the return, the length, the env's own success flag at the
+end (the first of ``success_keys`` in the last info: by default ``is_success``, the key
+Stable-Baselines3 reads, then ``success``, our envs' own) and the final distance from
+``info[distance_key]`` (default ``distance``; the env's unit, ours: m) where the env reports
+one. The summary's ``metric`` says which it is: 'distance' (rmse, mean, ... of the final
+distances) or, for an env without a distance, 'return' (no distance statistics at all).
 """
 from __future__ import annotations
 
@@ -11,6 +15,9 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+
+SUCCESS_KEYS = ('is_success', 'success')
+DISTANCE_KEY = 'distance'
 
 
 def summarize_final_distances(distances, threshold: float | None = None) -> dict:
@@ -35,22 +42,73 @@ def summarize_final_distances(distances, threshold: float | None = None) -> dict
 
 @dataclass
 class EvalResult:
-    final_distances: list = field(default_factory=list)
-    successes: list = field(default_factory=list)     # env's own info['success'] at the end
+    final_distances: list = field(default_factory=list)  # only episodes whose env reported one
+    successes: list = field(default_factory=list)     # the env's own success flag at the end
     returns: list = field(default_factory=list)
     lengths: list = field(default_factory=list)
     targets: list = field(default_factory=list)
     trajectories: list = field(default_factory=list)  # list of (T, 3) point-mass paths
     extra: dict = field(default_factory=dict)
+    distance_key: str = DISTANCE_KEY
+    success_key: str | None = None                    # the key the flags were read from
 
     def summary(self, threshold: float | None = None) -> dict:
-        s = summarize_final_distances(self.final_distances, threshold)
+        """metric 'distance': n, rmse, mean, median, p95, max, success_rate (final distance
+        <= threshold); metric 'return' (the env reported no distance): n only. Both:
+        distance_key (looked for), env_success_rate and success_key (when the env reports a
+        flag), mean_return, mean_length."""
+        n = len(self.returns)
+        if self.final_distances:
+            s = {'metric': 'distance', **summarize_final_distances(self.final_distances,
+                                                                    threshold)}
+            if len(self.final_distances) != n:
+                s['n_distance'], s['n'] = s['n'], n
+        else:
+            s = {'metric': 'return', 'n': n}
+        s['distance_key'] = self.distance_key
         if self.successes:
             s['env_success_rate'] = float(np.mean(self.successes))
+            s['success_key'] = self.success_key
         if self.returns:
             s['mean_return'] = float(np.mean(self.returns))
             s['mean_length'] = float(np.mean(self.lengths))
         return s
+
+
+def summary_line(summary: dict, unit=('m', 1.0)) -> str:
+    """One line for people: the metric reported and its numbers (distances in ``unit``)."""
+    key, label, k = summary.get('distance_key'), unit[0], unit[1]
+    if summary.get('metric') == 'distance':
+        parts = [f"metric: final distance (info['{key}'])", f"{summary['n']} episodes",
+                 f"RMSE {summary['rmse'] * k:.3g} {label}",
+                 f"mean {summary['mean'] * k:.3g} {label}"]
+        thr = summary.get('threshold')
+        if thr is not None and not math.isnan(summary['success_rate']):
+            parts.append(f"success (distance <= {thr * k:.3g} {label}) "
+                         f"{summary['success_rate']:.3f}")
+    else:
+        parts = [f"metric: return (no info['{key}'] from the env)", f"{summary['n']} episodes"]
+    if 'env_success_rate' in summary:
+        parts.append(f"env success (info['{summary['success_key']}']) "
+                     f"{summary['env_success_rate']:.3f}")
+    if 'mean_return' in summary:
+        parts.append(f"mean return {summary['mean_return']:.4g}")
+    return 'eval: ' + ', '.join(parts)
+
+
+def add_metric_options(p):
+    """argparse options --success-key / --distance-key (the train and evaluate CLIs)."""
+    p.add_argument('--success-key', default=None, metavar='KEY',
+                   help=f"info key of the env's success flag at an episode's end "
+                        f"(default: the first of {', '.join(SUCCESS_KEYS)} present)")
+    p.add_argument('--distance-key', default=DISTANCE_KEY, metavar='KEY',
+                   help='info key of the final distance to the goal; an env without it is '
+                        f'reported by return and success only (default: {DISTANCE_KEY})')
+
+
+def metric_kwargs(args) -> dict:
+    keys = SUCCESS_KEYS if args.success_key is None else (args.success_key,)
+    return {'success_keys': keys, 'distance_key': args.distance_key}
 
 
 def agent_policy(agent) -> Callable:
@@ -64,11 +122,19 @@ def random_policy(action_space, seed: int = 0) -> Callable:
     return lambda obs: rng.uniform(lo, hi).astype(action_space.dtype)
 
 
+def _success_flag(info, keys):
+    for key in keys:
+        if key in info and info[key] is not None:
+            return key, bool(info[key])
+    return None, None
+
+
 def run_episodes(env, policy: Callable, episodes: int, seed: int | None = 0,
-                 keep_trajectories: int = 0, reset_options: Callable[[int], dict] | None = None
-                 ) -> EvalResult:
-    """Run ``episodes`` full episodes with ``policy``; keep the first few trajectories."""
-    res = EvalResult()
+                 keep_trajectories: int = 0, reset_options: Callable[[int], dict] | None = None,
+                 success_keys=SUCCESS_KEYS, distance_key: str = DISTANCE_KEY) -> EvalResult:
+    """Run ``episodes`` full episodes with ``policy``; keep the first few trajectories.
+    ``success_keys``: info keys of the env's success flag, the first present is used."""
+    res = EvalResult(distance_key=distance_key)
     for ep in range(episodes):
         opts = reset_options(ep) if reset_options is not None else None
         obs, info = env.reset(seed=(None if seed is None else seed + ep), options=opts)
@@ -83,9 +149,12 @@ def run_episodes(env, policy: Callable, episodes: int, seed: int | None = 0,
                 traj.append(list(last['point_mass']))
             if term or trunc:
                 break
-        res.final_distances.append(float(last['distance']) if 'distance' in last else float(-r))
-        if 'success' in last:
-            res.successes.append(bool(last['success']))
+        if distance_key in last:
+            res.final_distances.append(float(last[distance_key]))
+        key, flag = _success_flag(last, success_keys)
+        if key is not None:
+            res.success_key = res.success_key or key
+            res.successes.append(flag)
         res.returns.append(ret)
         res.lengths.append(steps)
         if traj is not None:
@@ -93,11 +162,12 @@ def run_episodes(env, policy: Callable, episodes: int, seed: int | None = 0,
     return res
 
 
-def evaluate_agent(agent, env, episodes: int = 500, seed: int = 10_000, keep_trajectories: int = 5
-                   ) -> EvalResult:
+def evaluate_agent(agent, env, episodes: int = 500, seed: int = 10_000, keep_trajectories: int = 5,
+                   success_keys=SUCCESS_KEYS, distance_key: str = DISTANCE_KEY) -> EvalResult:
     """N test episodes with noise off (seeds seed, seed+1, ...: disjoint from training's)."""
     return run_episodes(env, agent_policy(agent), episodes, seed=seed,
-                        keep_trajectories=keep_trajectories)
+                        keep_trajectories=keep_trajectories, success_keys=success_keys,
+                        distance_key=distance_key)
 
 
 def _closest_reachable_fn(env):

@@ -2,12 +2,16 @@
 
     python -m naf_agent_node.train --env point2d_6 --steps 100000 --seed 0 \
         [--config config/agent.yaml] [--set key=value ...] [--run-dir DIR] [--resume CKPT] \
-        [--eval-episodes 500] [--no-plots] [--quiet]
+        [--eval-episodes 500] [--success-key KEY] [--distance-key KEY] [--no-plots] [--quiet]
 
-``--steps`` is the TOTAL env-step budget (a resumed run continues up to it). Writes to the run
-dir (default runs/<env>_s<seed>_<time>): episodes.csv (one row per episode), checkpoints/
-(periodic, every ``checkpoint_interval`` steps, at the next episode end), checkpoint_final.pt,
-eval.json (+ eval_distances.npy) and PNG plots. A non-finite loss/action stops training with a
+``--env``: a Gymnasium env id, a layout YAML path or a layout name on $MUSCLE_NAF_LAYOUT_PATH
+or in config/layouts (envutil.make_env). ``--steps`` is the TOTAL env-step budget (a resumed
+run continues up to it). Writes to the run dir (default runs/<env>_s<seed>_<time>):
+episodes.csv (one row per episode), checkpoints/ (periodic, every ``checkpoint_interval``
+steps, at the next episode end), checkpoint_final.pt, eval.json (+ eval_distances.npy) and PNG
+plots. The evaluation's ``metric`` (in eval.json and the JSON printed on stdout; one line on
+stderr says it too) is 'distance' for an env that reports info[--distance-key], else 'return'
+(with the env's own success rate either way). A non-finite loss/action stops training with a
 message and checkpoint_nonfinite.pt (weights from before the bad step); exit code 3.
 Bad arguments or config: one line on stderr, exit code 2.
 """
@@ -25,6 +29,7 @@ from collections import deque
 import numpy as np
 
 from .config import ConfigError, load_agent_config, parse_overrides
+from .evaluation import add_metric_options, metric_kwargs
 
 
 class CliError(Exception):
@@ -222,7 +227,9 @@ class Trainer:
 
 def build_parser():
     p = _Parser(prog='python -m naf_agent_node.train', description=__doc__.split('\n\n')[0])
-    p.add_argument('--env', required=True, help='gymnasium env id (point2d_6, ..., or any Box env)')
+    p.add_argument('--env', required=True,
+                   help='gymnasium env id (point2d_6, ..., or any Box env), layout YAML path or '
+                        'layout name')
     p.add_argument('--steps', type=int, default=100_000, help='total env steps')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--config', default=None, help='YAML config (default config/agent.yaml)')
@@ -233,6 +240,7 @@ def build_parser():
     p.add_argument('--eval-episodes', type=int, default=500)
     p.add_argument('--ood-episodes', type=int, default=50,
                    help='out-of-domain test episodes (0 = skip)')
+    add_metric_options(p)
     p.add_argument('--no-plots', action='store_true')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     return p
@@ -255,8 +263,9 @@ def _run(args) -> int:
     import torch
     from .agent import NAFAgent, NonFiniteError
     from .checkpoints import CheckpointError, read_checkpoint
-    from .envutil import EnvError, env_dims, get_success_threshold, make_curriculum_env, make_env
-    from .evaluation import evaluate_agent, out_of_domain_test, agent_policy
+    from .envutil import (EnvError, distance_unit, env_dims, env_label, get_success_threshold,
+                          make_curriculum_env, make_env)
+    from .evaluation import agent_policy, evaluate_agent, out_of_domain_test, summary_line
 
     try:
         eval_env = make_env(args.env)
@@ -285,15 +294,16 @@ def _run(args) -> int:
         env = make_curriculum_env(args.env) if cfg.curriculum else make_env(args.env)
     except EnvError as e:
         raise CliError(str(e)) from None
+    label = env_label(eval_env, args.env)
     run_dir = pathlib.Path(args.run_dir or
-                           f'runs/{args.env}_s{args.seed}_{time.strftime("%Y%m%d-%H%M%S")}')
+                           f'runs/{label}_s{args.seed}_{time.strftime("%Y%m%d-%H%M%S")}')
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / 'config.json').write_text(json.dumps(
         {'argv': sys.argv, 'env': args.env, 'seed': args.seed, 'steps': args.steps,
          'resume': args.resume, 'config': json.loads(cfg.to_json())}, indent=1))
     paper_threshold = get_success_threshold(eval_env)   # evaluation: the env's own d_thres
     trainer = Trainer(agent, env, run_dir, seed=args.seed, progress=not args.quiet,
-                      env_label=args.env)
+                      env_label=label)
     try:
         info = trainer.run(args.steps)
     except NonFiniteError as e:
@@ -307,19 +317,22 @@ def _run(args) -> int:
     ev = None
     if args.eval_episodes:
         t = time.perf_counter()
-        ev = evaluate_agent(agent, eval_env, episodes=args.eval_episodes)
+        ev = evaluate_agent(agent, eval_env, episodes=args.eval_episodes, **metric_kwargs(args))
         result['eval'] = ev.summary(paper_threshold)
-        result['eval']['threshold'] = paper_threshold
+        if result['eval']['metric'] == 'distance':
+            result['eval']['threshold'] = paper_threshold
+            np.save(run_dir / 'eval_distances.npy', np.asarray(ev.final_distances))
         result['eval']['wall_s'] = time.perf_counter() - t
-        np.save(run_dir / 'eval_distances.npy', np.asarray(ev.final_distances))
     if args.ood_episodes:
         result['out_of_domain'] = out_of_domain_test(eval_env, agent_policy(agent),
                                                      episodes=args.ood_episodes)
     (run_dir / 'eval.json').write_text(json.dumps(result, indent=1))
     if not args.no_plots:
         from .plots import write_all
-        write_all(run_dir, ev, eval_env, paper_threshold, title=args.env)
+        write_all(run_dir, ev, eval_env, paper_threshold, title=label)
     print(json.dumps(result, indent=1))
+    if ev is not None:
+        print(summary_line(result['eval'], distance_unit(eval_env)), file=sys.stderr)
     return 0
 
 

@@ -58,8 +58,8 @@ def test_malicious_checkpoint_runs_nothing_in_the_agent_node_or_the_bringup(tmp_
 
 
 BAD_ARGS = [
-    (['train', '--env', 'no_such_env'], "no params file for env 'no_such_env'"),
-    (['train', '--env', '{tmp}/missing.yaml'], 'no params file'),
+    (['train', '--env', 'no_such_env'], "no_such_env: field '<name>': unknown layout"),
+    (['train', '--env', '{tmp}/missing.yaml'], 'missing.yaml: no such file'),
     (['train', '--env', '{tmp}/bad_layout.yaml'], "unknown layout"),
     (['train', '--env', '{tmp}/not_yaml.yaml'], 'not a readable params file'),
     (['train', '--env', '{tmp}/bad_numbers.yaml'], 'max_episode_steps must be a number >= 0'),

@@ -353,7 +353,7 @@ def test_launch_refuses_a_bad_configuration_before_starting_any_node(env, tmp_pa
         g.stop()
     out = g.output()
     assert g.proc.returncode == 1, out
-    assert "no params file for env 'no_such_env'" in out and 'process started' not in out, out
+    assert "no_such_env: field '<name>': unknown layout" in out and 'process started' not in out, out
     assert not (tmp_path / 'run').exists()
 
 

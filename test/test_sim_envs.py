@@ -52,8 +52,8 @@ def test_spaces_and_info(envs, name, n, dim):
     assert obs.dtype == np.float32 and env.observation_space.contains(obs)
     if dim == 2:
         assert obs[1] == 0.0
-    assert set(info) >= {'point_mass', 'distance', 'success', 'episode'}
-    assert info['episode'] == 0 and info['success'] is False
+    assert set(info) >= {'point_mass', 'distance', 'success', 'is_success', 'episode_index'}
+    assert info['episode_index'] == 0 and info['success'] is False and info['is_success'] is False
     obs2, r, term, trunc, info = env.step(env.action_space.sample())
     assert np.array_equal(obs, obs2)                 # the observation is the target
     assert isinstance(r, float) and isinstance(term, bool) and isinstance(trunc, bool)

@@ -2,9 +2,18 @@
 # One idempotent set-up step: .venv with the pinned requirements, the wheels' CMake fix,
 # and a colcon build of muscle_naf_msgs + muscle_naf into install/. A second run only
 # re-checks stamps and re-runs colcon (a few seconds).
+#   --bench  also install bench/requirements-bench.txt (benchmark-only packages, pinned,
+#            with requirements.lock as constraints)
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
+BENCH=
+for arg in "$@"; do
+  case "$arg" in
+    --bench) BENCH=1 ;;
+    *) echo "usage: bash tools/setup.sh [--bench]" >&2; exit 2 ;;
+  esac
+done
 PY="${PYTHON:-python3.11}"
 command -v "$PY" >/dev/null 2>&1 || PY=python3
 
@@ -23,6 +32,16 @@ if [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
   "$VPY" -m pip install -q --disable-pip-version-check -r requirements.txt -c requirements.lock
   "$VPY" tools/fix_ros_wheel_cmake.py "$ROOT/.venv"
   echo "$WANT" > "$STAMP"
+fi
+if [ -n "$BENCH" ]; then
+  BSTAMP=.venv/.muscle_naf_bench_requirements
+  BWANT="$(cat bench/requirements-bench.txt requirements.lock | sha256sum | cut -d' ' -f1)"
+  if [ "$(cat "$BSTAMP" 2>/dev/null)" != "$BWANT" ]; then
+    echo "[setup] installing bench/requirements-bench.txt"
+    "$VPY" -m pip install -q --disable-pip-version-check -r bench/requirements-bench.txt \
+      -c requirements.lock
+    echo "$BWANT" > "$BSTAMP"
+  fi
 fi
 
 # The C++ update kernel (backward: cpp): built once beside its source (~20 s; later runs
