@@ -35,6 +35,7 @@ setup(
             'muscle_naf_bringup = muscle_naf.bringup:entry',
             'bag_replay = muscle_naf.bag_replay:main',
             'bag_report = muscle_naf.bag_report:main',
+            'bag_recover = muscle_naf.bag_recover:main',
         ],
     },
 )

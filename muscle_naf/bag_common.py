@@ -1,4 +1,5 @@
-"""Shared pieces of the episode recorder, replay and report: types, QoS, bag discovery, errors.
+"""Shared pieces of the episode recorder, replay, report and recovery: types, header stamps
+from CDR bytes, QoS, bag discovery, errors.
 
 Everything here is importable without rclpy except the QoS helpers, which import it lazily.
 """
@@ -6,6 +7,7 @@ from __future__ import annotations
 
 import functools
 import pathlib
+import struct
 import sys
 
 # The stack's topics (relative names) and their types: the recorder's default topic list.
@@ -60,6 +62,39 @@ def build_typestore():
         types.update(get_types_from_msg(path.read_text(encoding='utf-8'), name))
     store.register(types)
     return store
+
+
+# ---------------------------------------------------------------------------- CDR bytes
+def header_stamp(type_name: str, data: bytes, header_first=frozenset()):
+    """(sec, nanosec) of the std_msgs/Header a message starts with, read from its CDR bytes
+    (MarkerArray: the first marker's header); None if it has none.
+
+    header_first: further types whose first field is a std_msgs/msg/Header."""
+    if type_name in HEADER_FIRST or type_name in header_first:
+        offset = 4
+    elif type_name == 'visualization_msgs/msg/MarkerArray':
+        offset = 8  # uint32 sequence length, then the first Marker (starts with a Header)
+        if len(data) < 8 or struct.unpack_from('<I' if data[1] else '>I', data, 4)[0] == 0:
+            return None
+    else:
+        return None
+    if len(data) < offset + 8:
+        return None
+    return struct.unpack_from('<iI' if data[1] else '>iI', data, offset)
+
+
+HEADER_FIRST = {
+    'geometry_msgs/msg/PoseStamped', 'muscle_naf_msgs/msg/MuscleLayout',
+    'muscle_naf_msgs/msg/StepFeedback', 'muscle_naf_msgs/msg/MuscleExcitation',
+    'muscle_naf_msgs/msg/EpisodeSummary',
+}
+
+
+def import_type(type_name: str):
+    """'pkg/msg/Name' -> the rclpy message class."""
+    import importlib
+    pkg, kind, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
 
 
 # ---------------------------------------------------------------------------- QoS conversion
@@ -119,7 +154,8 @@ def find_bags(args) -> tuple[list[pathlib.Path], list[str]]:
 
     A bag directory (with metadata.yaml) is taken as is. Any other directory is searched
     recursively for bag directories; sub-directories that look like an unfinished bag (a
-    .mcap/.db3 file but no metadata.yaml, e.g. left by a SIGKILL) are skipped with a warning.
+    .mcap/.db3 file but no metadata.yaml, e.g. left by a SIGKILL) are skipped with a warning
+    (bag_recover makes them bags).
     Raises BagError for an argument that is neither.
     """
     bags: list[pathlib.Path] = []
@@ -141,8 +177,14 @@ def find_bags(args) -> tuple[list[pathlib.Path], list[str]]:
         for sub in sorted(path.rglob('*')):
             if sub.is_dir() and not is_bag_dir(sub) and (
                     any(sub.glob('*.mcap')) or any(sub.glob('*.db3'))):
+                from muscle_naf.bag_storage import storage_busy
+                if any(storage_busy(f) for f in (*sub.glob('*.mcap'), *sub.glob('*.db3'))):
+                    warnings.append(f'{sub}: skipped, being recorded (open in a running '
+                                    'recorder)')
+                    continue
                 warnings.append(f'{sub}: skipped, no metadata.yaml (bag never closed, e.g. '
-                                'recorder killed with SIGKILL)')
+                                'recorder killed with SIGKILL; `python -m '
+                                'muscle_naf.bag_recover` repairs it)')
         if not found:
             raise BagError(f'{arg}: no rosbag2 bag (metadata.yaml) in this directory')
         bags.extend(found)

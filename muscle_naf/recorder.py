@@ -1,8 +1,12 @@
 """episode_recorder: records the stack's topics into rosbag2 bags, one bag per episode.
 
 Subscriptions are raw (serialized CDR, no deserialization on the hot path) and the bytes go
-unchanged into rosbags' rosbag2 Writer (MCAP by default, sqlite3 optional). Custom types are
-registered from muscle_naf_msgs' .msg files, so each bag embeds its message definitions.
+unchanged into the bag: MCAP written with the mcap library (bag_storage.McapBagWriter) by
+default, sqlite3 (rosbags' Writer) optional. Custom types are registered from muscle_naf_msgs'
+.msg files, so each bag embeds its message definitions. Crash safety: an open bag is flushed
+to the OS when an episode in it is complete and at least every flush_period s, and synced to
+disk every fsync_period s, so a SIGKILL leaves every finished episode in the file;
+`python -m muscle_naf.bag_recover` indexes such a file and writes its metadata.yaml.
 See docs/RECORDING.md for the episode attribution rules, late-join and loss figures.
 """
 from __future__ import annotations
@@ -11,7 +15,6 @@ import bisect
 import datetime
 import pathlib
 import signal
-import struct
 import sys
 import time
 from collections import OrderedDict, deque
@@ -25,8 +28,10 @@ from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from rcl_interfaces.msg import ParameterDescriptor
 
-from muscle_naf.bag_common import (BAG_VERSION, CD_PREFIX, LATCHED_TOPICS, STACK_TOPICS,
-                                   build_typestore, rclpy_qos_to_rosbags)
+from muscle_naf.bag_common import (LATCHED_TOPICS, STACK_TOPICS, build_typestore,
+                                   header_stamp, import_type as _import_type,
+                                   rclpy_qos_to_rosbags)
+from muscle_naf.bag_storage import BagSink, FileSyncer
 
 SPLIT_MODES = ('episode', 'episodes', 'run')
 # Topics whose messages carry their own episode number (field `episode`).
@@ -43,75 +48,6 @@ HOLD_S = 0.05  # untagged messages wait this long for the step_feedback they go 
 # step_feedback in the main job (docs/NODES.md); 20000 is ~20 s of the stack's traffic per
 # topic at training speed, a few MB.
 STREAM_DEPTH = 20000
-
-
-def header_stamp(type_name: str, data: bytes, header_first=frozenset()):
-    """(sec, nanosec) of the std_msgs/Header a message starts with, read from its CDR bytes
-    (MarkerArray: the first marker's header); None if it has none.
-
-    header_first: further types whose first field is a std_msgs/msg/Header."""
-    if type_name in HEADER_FIRST or type_name in header_first:
-        offset = 4
-    elif type_name == 'visualization_msgs/msg/MarkerArray':
-        offset = 8  # uint32 sequence length, then the first Marker (starts with a Header)
-        if len(data) < 8 or struct.unpack_from('<I' if data[1] else '>I', data, 4)[0] == 0:
-            return None
-    else:
-        return None
-    if len(data) < offset + 8:
-        return None
-    return struct.unpack_from('<iI' if data[1] else '>iI', data, offset)
-
-
-HEADER_FIRST = {
-    'geometry_msgs/msg/PoseStamped', 'muscle_naf_msgs/msg/MuscleLayout',
-    'muscle_naf_msgs/msg/StepFeedback', 'muscle_naf_msgs/msg/MuscleExcitation',
-    'muscle_naf_msgs/msg/EpisodeSummary',
-}
-
-
-def _import_type(type_name: str):
-    """'pkg/msg/Name' -> the rclpy message class."""
-    import importlib
-    pkg, kind, name = type_name.split('/')
-    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
-
-
-class BagSink:
-    """One open rosbag2 bag: lazily added connections, message counts, episodes contained."""
-
-    def __init__(self, path: pathlib.Path, storage: str, typestore, custom: dict):
-        from rosbags.rosbag2 import StoragePlugin, Writer
-        plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
-        self.path = path
-        self.writer = Writer(path, version=BAG_VERSION, storage_plugin=plugin)
-        self.writer.open()
-        self.typestore = typestore
-        self.custom = dict(custom)
-        self.connections = {}
-        self.count = 0
-        self.episodes: set[int] = set()
-        self.superseded_at = None  # monotonic time a later bag was opened
-        self.summarized = False  # last episode of this bag complete: its EpisodeSummary and
-                                 # the StepFeedback of its final step both recorded
-
-    def write(self, topic: str, type_name: str, qos_list, stamp: int, data: bytes):
-        conn = self.connections.get(topic)
-        if conn is None:
-            msgdef, _ = self.typestore.generate_msgdef(type_name, ros_version=2)
-            conn = self.writer.add_connection(
-                topic, type_name, msgdef=msgdef, rihs01=self.typestore.hash_rihs01(type_name),
-                offered_qos_profiles=qos_list)
-            self.connections[topic] = conn
-        self.writer.write(conn, stamp, data)
-        self.count += 1
-
-    def close(self):
-        for key, value in self.custom.items():
-            self.writer.set_custom_data(CD_PREFIX + key, str(value))
-        eps = sorted(self.episodes)
-        self.writer.set_custom_data(CD_PREFIX + 'episodes', ','.join(map(str, eps)))
-        self.writer.close()
 
 
 class EpisodeRecorder(Node):
@@ -149,6 +85,21 @@ class EpisodeRecorder(Node):
         self.summary_close_delay = declare(
             'summary_close_delay', 0.2,
             'Seconds a superseded bag stays open once its EpisodeSummary has arrived')
+        self.writer = declare(
+            'writer', 'mcap', "MCAP writer: mcap (the mcap library) or rosbags (rosbags' "
+            'Writer, chunks cut at each flush); sqlite3 always uses rosbags')
+        self.flush_period = declare(
+            'flush_period', 1.0,
+            'Longest time (s) recorded data waits in memory; an open bag is also flushed as '
+            'soon as an episode in it is complete. 0: flush only when a chunk is full and on '
+            'close (a SIGKILL then loses the open bags)')
+        self.fsync_period = declare(
+            'fsync_period', 1.0, 'Seconds between fdatasync of the flushed bag files (a '
+            'crash of the machine keeps what was synced); 0: never')
+        if self.writer not in ('mcap', 'rosbags'):
+            raise ValueError(f"writer must be 'mcap' or 'rosbags', not {self.writer!r}")
+        if self.flush_period < 0 or self.fsync_period < 0:
+            raise ValueError('flush_period and fsync_period must be >= 0')
         if self.storage not in ('mcap', 'sqlite3'):
             raise ValueError(f"storage must be 'mcap' or 'sqlite3', not {self.storage!r}")
         if self.split not in SPLIT_MODES:
@@ -159,6 +110,9 @@ class EpisodeRecorder(Node):
         self.out_dir.mkdir(parents=True, exist_ok=True)
 
         self.typestore = build_typestore()
+        self.syncer = FileSyncer(self.fsync_period,
+                                 on_error=lambda text: self.get_logger().warning(text))
+        self.syncer.add(self.out_dir, self.out_dir.parent)
         self.header_first = set()  # recorded types starting with a std_msgs/Header
         self.subs = {}          # resolved topic -> Subscription
         self.types = {}         # resolved topic -> type name
@@ -256,6 +210,9 @@ class EpisodeRecorder(Node):
                     self.destroy_subscription(sub)
                     self._subscribe(topic, self.types[topic], reliable=False)
         self._flush_held()
+        for bag in self.bags.values():
+            if bag.maybe_flush(now, self.flush_period):
+                self.syncer.add(*bag.files())
         self._close_finished(now)
 
     # ------------------------------------------------------------------ routing
@@ -288,7 +245,8 @@ class EpisodeRecorder(Node):
         copies = [t for t, v in self.latched.items() if v[2]]
         if copies:
             custom['latched_copies'] = ','.join(sorted(copies))
-        bag = BagSink(self._bag_name(key), self.storage, self.typestore, custom)
+        bag = BagSink(self._bag_name(key), self.storage, self.typestore, custom, self.writer)
+        self.syncer.add(bag.path, self.out_dir)  # the new folder's entries, at the next sync
         now = time.monotonic()
         for other in self.bags.values():
             if other.superseded_at is None:
@@ -357,8 +315,12 @@ class EpisodeRecorder(Node):
                 del table[next(iter(table))]
         if self.feedback_step.get(episode, -1) >= self.summary_steps.get(episode, 2**32):
             bag = self.bags.get(self._key(episode))
-            if bag is not None and (self.split == 'episode' or (
-                    self.split == 'episodes' and episode % self.per_bag == self.per_bag - 1)):
+            if bag is None:
+                return
+            # Complete: flush once the untagged messages held with it are written.
+            bag.flush_at = min(bag.flush_at or float('inf'), time.monotonic() + HOLD_S)
+            if self.split == 'episode' or (
+                    self.split == 'episodes' and episode % self.per_bag == self.per_bag - 1):
                 bag.summarized = True
 
     def _check_loss(self, episode: int, step: int):
@@ -435,7 +397,9 @@ class EpisodeRecorder(Node):
             self.get_logger().error(f'closing bag {bag.path} failed: {exc}')
             return
         self.closed.append((bag.path, bag.count))
-        self.get_logger().info(f'closed bag {bag.path} ({bag.count} messages)')
+        self.syncer.add(*bag.files(), bag.path / 'metadata.yaml', bag.path)
+        self.get_logger().info(f'closed bag {bag.path} ({bag.count} messages, '
+                               f'{bag.flushes} flushes)')
 
     def close_all(self):
         self._flush_held(force=True)
@@ -446,6 +410,7 @@ class EpisodeRecorder(Node):
             self.pending.clear()
         for key in list(self.bags):
             self._close(key)
+        self.syncer.stop()
         total = sum(self.received.values())
         self.get_logger().info(
             f'recorder stopped: {total} messages received, {len(self.closed)} bags closed; '

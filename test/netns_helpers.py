@@ -213,7 +213,7 @@ class NodeProcess:
         return self.proc.returncode
 
 
-EPISODE_COLUMNS = ('mode', 'namespace', 'episode', 'steps', 'total_reward', 'final_distance',
+EPISODE_COLUMNS = ('mode', 'namespace', 'episode', 'length', 'return', 'final_distance',
                    'success', 'total_steps')   # the order when the file has no header row
 
 
@@ -233,7 +233,7 @@ def episode_rows(path: pathlib.Path) -> list[dict]:
             r = dict(zip(columns, row))
             try:
                 out.append({'mode': r['mode'], 'namespace': r['namespace'],
-                            'episode': int(r['episode']), 'steps': int(r['steps']),
+                            'episode': int(r['episode']), 'steps': int(r['length']),
                             'success': r['success'].strip().lower() in ('1', 'true'),
                             'total_steps': int(r['total_steps'])})
             except (KeyError, ValueError):

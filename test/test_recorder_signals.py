@@ -2,9 +2,10 @@
 
 Paused runs (the fake stack stops in the middle of episode 2 and the recorder is signalled)
 check bag readability exactly; streaming runs (the stack keeps publishing while the recorder
-is signalled) measure the loss against the stack's own per-message log. Run with -s to see
-the figures (docs/RECORDING.md quotes them); MUSCLE_NAF_LOSS_STEPS sets the episode length
-of the streaming runs (default 20 steps).
+is signalled) measure the loss against the stack's own per-message log. After a SIGKILL the
+bags left open are repaired with bag_recover first. Run with -s to see the figures
+(docs/RECORDING.md quotes them); MUSCLE_NAF_LOSS_STEPS sets the episode length of the
+streaming runs (default 20 steps).
 """
 import collections
 import os
@@ -20,6 +21,14 @@ from test_recorder_common import (bag_dirs, check_fields, fake_args, load_log,
                                   read_anyreader, read_mcap, recorder_args, wait_status)
 
 STEPS = 5
+FLUSH_WAIT_S = 1.0 + 0.5  # the recorder's flush_period (default 1 s) + its 50 ms tick, margin
+
+
+def recover(run_dir):
+    res = subprocess.run([sys.executable, '-m', 'muscle_naf.bag_recover', str(run_dir)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return res.stdout
 
 
 def paused_run(tmp_path, sig, storage='mcap'):
@@ -36,6 +45,7 @@ def paused_run(tmp_path, sig, storage='mcap'):
         # leaves them readable).
         wait_for(lambda: all((out / f'sig_ep{e:06d}' / 'metadata.yaml').exists() for e in (0, 1)),
                  30, what='the finished episodes\' bags to close')
+        time.sleep(FLUSH_WAIT_S)  # the open bag's data waits at most flush_period in memory
     rec_out = stop(rec, sig)
     stop(stack)
     return out, paused, rec, rec_out
@@ -64,38 +74,40 @@ def test_signal_mid_episode_closes_every_bag(tmp_path, sig):
 
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
-def test_sigkill_keeps_finished_episodes(tmp_path, storage):
+def test_sigkill_keeps_everything_flushed(tmp_path, storage):
+    """SIGKILL 1.5 s after the last message: the finished episodes' bags are closed and
+    whole; the open bag has no metadata.yaml (bag_report skips it) but holds everything
+    (flushed after flush_period), which bag_recover makes a bag: nothing is lost."""
     out, paused, rec, _ = paused_run(tmp_path, signal.SIGKILL, storage)
     assert rec.returncode == -signal.SIGKILL
     bags = bag_dirs(out)
     assert [b.name for b in bags] == ['sig_ep000000', 'sig_ep000001', 'sig_ep000002']
-    for e, bag in enumerate(bags[:2]):
-        per_topic = collections.Counter()
-        for topic, msgtype, _t, msg in read_anyreader(bag):
-            per_topic[check_fields(topic, msgtype, msg, STEPS)] += 1
-        assert per_topic['step_feedback'] == STEPS + 1 and per_topic['episode_summary'] == 1
-        assert per_topic['excitation'] == STEPS
-    # the open bag is lost: no metadata.yaml; the MCAP has no chunk yet, the sqlite3
-    # database no committed message
     assert not (bags[2] / 'metadata.yaml').exists()
     data = next(bags[2].glob('*.mcap' if storage == 'mcap' else '*.db3'))
-    rows = None
-    if storage == 'sqlite3':
-        import sqlite3
-        with sqlite3.connect(data) as db:
-            rows = db.execute('SELECT COUNT(*) FROM messages').fetchone()[0]
-        assert rows == 0
     print(f'\nSIGKILL mid-episode 2 ({storage}): open bag {data.name} is '
-          f'{data.stat().st_size} bytes, no metadata.yaml, messages table rows: {rows}')
-    # the report skips the unfinished bag with a warning and reports the rest
+          f'{data.stat().st_size} bytes, no metadata.yaml')
     res = subprocess.run([sys.executable, '-m', 'muscle_naf.bag_report', str(out),
                           '--out', str(tmp_path / 'rep')], capture_output=True, text=True,
                          timeout=120)
     assert res.returncode == 0, res.stderr
-    assert 'skipped, no metadata.yaml' in res.stderr
+    assert 'skipped, no metadata.yaml' in res.stderr and 'bag_recover' in res.stderr
     rows = [r.split() for r in res.stdout.splitlines()]
-    rows = [r for r in rows if len(r) == 5 and r[0].isdigit()]
-    assert [int(r[0]) for r in rows] == [0, 1]
+    assert [int(r[0]) for r in rows if len(r) == 5 and r[0].isdigit()] == [0, 1]
+
+    text = recover(out)
+    assert text.splitlines()[-1].startswith('bag_recover: 1 bag(s) recovered'), text
+    totals = collections.Counter()
+    for bag in bags:
+        messages = read_anyreader(bag)
+        if storage == 'mcap':
+            assert len(messages) == len(read_mcap(bag))
+        for topic, msgtype, _t, msg in messages:
+            totals[check_fields(topic, msgtype, msg, STEPS)] += 1
+    expected = {k: v for k, v in paused.items() if v}
+    expected['muscle_layout'] += 2  # the copies in bags 1 and 2
+    assert dict(totals) == expected  # everything published before the pause
+    last = read_anyreader(bags[2])
+    assert max(m.step for t, _, _, m in last if t == '/step_feedback') == 2
 
 
 def message_ids(messages):
@@ -135,31 +147,31 @@ def test_loss_while_streaming(tmp_path, sig):
     t_sig = time.time_ns()
     rec_out = stop(rec, sig)
     time.sleep(0.3)
-    stop(stack)
+    stop(stack, timeout=30)  # after a SIGKILL its acks wait 2 s per topic: keep its log
     published = [e for e in load_log(log) if e['topic'] != 'muscle_layout']
     before = {log_ids(e): e for e in published if e['stamp'] < t_sig}
-    recorded, readable, unreadable = set(), [], []
+    unfinished = [b for b in bag_dirs(out) if not (b / 'metadata.yaml').exists()]
+    if sig == signal.SIGKILL:
+        recover(out)
+    recorded = set()
     for bag in bag_dirs(out):
-        if (bag / 'metadata.yaml').exists():
-            readable.append(bag)
-            recorded |= message_ids(read_anyreader(bag))
-        else:
-            unreadable.append(bag)
+        recorded |= message_ids(read_anyreader(bag))
     lost = {k: v for k, v in before.items() if k not in recorded}
+    old_lost = {k: v for k, v in lost.items() if v['stamp'] < t_sig - 10**9}
     after = len(recorded - set(before))
     lost_eps = sorted({v['episode'] for v in lost.values()})
     rate = len(before) / ((t_sig - published[0]['stamp']) / 1e9)
     print(f'\n{sig.name}: {len(before)} messages published before the signal '
-          f'({rate:.0f} msg/s, {steps} steps/episode); lost {len(lost)} '
-          f'(episodes {lost_eps}); {after} received after the signal also recorded; '
-          f'{len(readable)} bags readable, {len(unreadable)} unfinished bags '
-          f'({[b.name for b in unreadable]})')
+          f'({rate:.0f} msg/s, {steps} steps/episode); lost {len(lost)} (episodes {lost_eps}), '
+          f'{len(old_lost)} of them published more than 1 s before the signal; {after} '
+          f'received after the signal also recorded; {len(bag_dirs(out))} bags, '
+          f'{len(unfinished)} left unfinished ({[b.name for b in unfinished]}) and recovered')
     if sig == signal.SIGTERM:
         assert rec.returncode == 0, rec_out
-        assert not unreadable and not lost
+        assert not unfinished and not lost
     else:
-        # Only the newest episodes are lost: those whose bags were still open, and (on a loaded
-        # machine) those still queued in DDS when the recorder died; every closed bag is whole.
-        assert len(unreadable) >= 1
-        first_open = min(int(b.name.rsplit('_ep', 1)[1]) for b in unreadable)
-        assert all(e >= first_open for e in lost_eps), (first_open, lost_eps)
+        # Only what was received in the last second (at most flush_period in memory, plus
+        # what DDS still queued for the recorder) is lost; every bag is readable after
+        # bag_recover.
+        assert len(unfinished) >= 1
+        assert not old_lost, sorted(old_lost.values(), key=lambda v: v['stamp'])[:10]

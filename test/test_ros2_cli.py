@@ -32,7 +32,7 @@ pytestmark = pytest.mark.skipif(
            'made by ../shared/tools/ros2-cli-setup.sh; tools/test.sh does that when it can)')
 
 EXECUTABLES = {'muscle_sim_node', 'naf_agent_node', 'episode_recorder', 'muscle_naf_bringup',
-               'bag_replay', 'bag_report'}
+               'bag_replay', 'bag_report', 'bag_recover'}
 SIM_PARAMS = ROOT / 'config' / 'point2d_6.yaml'
 
 
@@ -109,7 +109,7 @@ class Group:
         self.proc.wait(timeout=10)
 
 
-def test_pkg_executables_lists_all_six(env):
+def test_pkg_executables_lists_every_executable(env):
     out = ros2(env, 'pkg', 'executables', 'muscle_naf').stdout
     assert {line.split()[1] for line in out.splitlines()} == EXECUTABLES, out
 
