@@ -5,6 +5,8 @@ Importing this module registers the paper's environments 'point2d_6', 'point2d_1
 YAML path: make_env('example_ellipse_10') or MuscleEnv(layout='/path/to/layout.yaml'), or for
 gym.make / gym.make_vec its EnvSpec, layout_spec('/path/to/layout.yaml'). A layout name is looked
 up in layout.layout_dirs() ($MUSCLE_NAF_LAYOUT_PATH first, then the shipped config/layouts).
+It also registers the tracking environments 'point2d_6_track', ... (tracking.TrackingEnv: the
+same layouts, 10 ms control, activation dynamics on).
 
 Observation: the target position (x, y, z) in m, float32 (y = 0 in 2D); the observation space
 is the anchors' bounding box (the domain lies inside the anchors' convex hull); in 2D its y
@@ -136,10 +138,17 @@ def layout_spec(name_or_path: str) -> EnvSpec | None:
     return EnvSpec(id=env_id, entry_point=ENTRY_POINT, kwargs={'layout': str(path.resolve())})
 
 
+TRACK_ENTRY_POINT = 'muscle_sim_node.tracking:TrackingEnv'
+TRACK_SUFFIX = '_track'
+
+
 def register_envs():
     for name in PAPER_ENVS:
         if name not in gym.registry:
             gym.register(id=name, entry_point=ENTRY_POINT, kwargs={'layout': name})
+        if name + TRACK_SUFFIX not in gym.registry:
+            gym.register(id=name + TRACK_SUFFIX, entry_point=TRACK_ENTRY_POINT,
+                         kwargs={'layout': name})
 
 
 register_envs()

@@ -28,6 +28,8 @@ A layout file (all lengths in m, masses in kg, forces in N, times in s)::
     max_episode_steps: 200          # truncation (not terminal)
     success_threshold: 0.005        # d_thres
     success_reward: 5.0             # omega
+    activation_dynamics:            # optional; absent (or false): excitation = activation
+      {tau_act: 0.01, tau_deact: 0.04}   # first-order dynamics (activation.py); true: these
 
 Anchor generators (exactly one key):
 
@@ -60,10 +62,11 @@ PAPER_ENVS = ('point2d_6', 'point2d_14', 'point2d_24', 'point3d_8')
 
 TOP_KEYS = {'name', 'description', 'dimension', 'anchors', 'muscle_names', 'muscle', 'muscles',
             'mass', 'point_damping', 'initial_position', 'reset_point_mass', 'control_period',
-            'substep', 'max_episode_steps', 'success_threshold', 'success_reward'}
+            'substep', 'max_episode_steps', 'success_threshold', 'success_reward',
+            'activation_dynamics'}
 #: Keys load_layout(..., **overrides) may replace after loading.
 OVERRIDABLE = {'control_period', 'max_episode_steps', 'success_threshold', 'success_reward',
-               'reset_point_mass', 'substep', 'mass', 'point_damping'}
+               'reset_point_mass', 'substep', 'mass', 'point_damping', 'activation_dynamics'}
 NAME_RE = re.compile(r'^[a-z][a-z0-9_]*$')
 
 
@@ -106,6 +109,7 @@ class Layout:
     success_reward: float = 5.0
     reset_point_mass: bool = True
     initial_position: np.ndarray | None = None   # None: the zero-excitation equilibrium
+    activation_dynamics: tuple | None = None     # (tau_act, tau_deact) s; None: off
     description: str = ''
     source: str = '<dict>'
     raw: dict = field(default_factory=dict, repr=False)
@@ -124,7 +128,8 @@ class Layout:
 
     @property
     def digest(self) -> str:
-        """Hash of everything that determines the physics and the domain (for caches)."""
+        """Hash of the anchors, muscles, mass and damping, which determine the domain (for
+        caches); activation dynamics are left out: they change no equilibrium."""
         payload = {'dimension': self.dimension, 'anchors': np.round(self.anchors, 12).tolist(),
                    'muscles': self.muscles.as_dicts(), 'mass': self.mass,
                    'point_damping': self.point_damping}
@@ -389,6 +394,14 @@ def layout_from_dict(data: dict, source: str = '<dict>', default_name: str = 'cu
         if dimension == 2 and init[1] != 0:
             raise LayoutError(source, 'initial_position[1]', 'must be 0 in a 2D layout')
         kw['initial_position'] = _frozen(init)
+    act = data.get('activation_dynamics')
+    if act is True:
+        act = {}
+    if act is not None and act is not False:
+        act = _mapping(source, 'activation_dynamics', act, {'tau_act', 'tau_deact'})
+        kw['activation_dynamics'] = tuple(
+            _number(source, f'activation_dynamics.{k}', act.get(k, default), positive=True)
+            for k, default in (('tau_act', 0.01), ('tau_deact', 0.04)))
     desc = data.get('description', '')
     if not isinstance(desc, str):
         raise LayoutError(source, 'description', 'expected a string')

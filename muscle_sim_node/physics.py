@@ -23,6 +23,11 @@ part (clamped at 0): it is integrated explicitly, which keeps the matrix positiv
 
 2D layouts: P stays in the plane y = 0. Every anchor has y = 0, so the muscle forces have no y
 component; the y row of the update is dropped (zero y force) and reset puts y = 0 exactly.
+
+Activation dynamics (layout key activation_dynamics, activation.py): when on, the held
+excitation drives each muscle's activation, integrated exactly over every substep before that
+substep's force, and the forces use the activation; when off (the paper's layouts) the
+excitation is the activation and nothing else changes.
 """
 from __future__ import annotations
 
@@ -31,6 +36,7 @@ import math
 import numpy as np
 import pybullet as p
 
+from .activation import ActivationDynamics
 from .layout import Layout
 from .muscles import ConstantExcitationKernel, MuscleSet, validate_excitation
 
@@ -175,6 +181,10 @@ class MuscleWorld:
         self.time = 0.0
         self._excitation = np.zeros(self.n)
         self._kernel = ConstantExcitationKernel(self.muscles, self._excitation)
+        #: ActivationDynamics, or None: the excitation acts directly (the paper's model).
+        self.activation_dynamics = None if layout.activation_dynamics is None else \
+            ActivationDynamics(*layout.activation_dynamics)
+        self._activation = self._excitation
 
         self.client = p.connect(p.DIRECT)
         if self.client < 0:
@@ -227,13 +237,31 @@ class MuscleWorld:
         a = np.array(excitation, dtype=np.float64) if validated else \
             validate_excitation(excitation, self.n)
         self._excitation = a
+        if self.activation_dynamics is None:
+            self._activation = a
+        self._kernel = ConstantExcitationKernel(self.muscles, self._activation)
+
+    @property
+    def activation(self) -> np.ndarray:
+        """The activations the muscle forces use (the excitation when activation dynamics are
+        off)."""
+        return self._activation.copy()
+
+    def set_activation(self, activation):
+        """Set the activation state (validated, clipped to [0,1]); without activation dynamics
+        this is set_excitation."""
+        a = validate_excitation(activation, self.n)
+        if self.activation_dynamics is None:
+            self.set_excitation(a, validated=True)
+            return
+        self._activation = a
         self._kernel = ConstantExcitationKernel(self.muscles, a)
 
     def muscle_lengths(self) -> np.ndarray:
         return geometry(self.anchors, self.position)[0]
 
     def muscle_forces(self) -> np.ndarray:
-        """Tensions T_i (N) at the current state and excitation, damping included."""
+        """Tensions T_i (N) at the current state and activation, damping included."""
         x, v = self.position, self.velocity
         lengths, u = geometry(self.anchors, x)
         t = self._kernel(lengths)[0]
@@ -242,11 +270,11 @@ class MuscleWorld:
         return t
 
     def energy(self) -> float:
-        """Kinetic energy of P plus the muscles' elastic energy at the held excitation (J)."""
+        """Kinetic energy of P plus the muscles' elastic energy at the activation (J)."""
         x, v = self.position, self.velocity
         lengths, _ = geometry(self.anchors, x)
         return 0.5 * self.mass * float(v @ v) + float(
-            self.muscles.potential(lengths, self._excitation).sum())
+            self.muscles.potential(lengths, self._activation).sum())
 
     # --- stepping -----------------------------------------------------------------------
     def advance(self, substeps: int | None = None):
@@ -254,6 +282,14 @@ class MuscleWorld:
         excitation. The hot loop: a few vectorised numpy operations over the muscles, a closed
         form 2x2 / 3x3 solve, one applyExternalForce and one stepSimulation per substep."""
         n = self.substeps_per_control if substeps is None else int(substeps)
+        if self.activation_dynamics is not None:       # activation first, then the force
+            if n != 1:
+                for _ in range(n):
+                    self.advance(1)
+                return
+            self._activation = self.activation_dynamics.step(self._activation, self._excitation,
+                                                             self.substep)
+            self._kernel = ConstantExcitationKernel(self.muscles, self._activation)
         cid, body = self.client, self.body
         get_pos, get_vel = p.getBasePositionAndOrientation, p.getBaseVelocity
         apply, step = p.applyExternalForce, p.stepSimulation

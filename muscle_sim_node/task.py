@@ -119,6 +119,9 @@ class StepResult:
     excitation: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (N,), empty at step 0
     muscle_force: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) tensions, N
     sim_time: float = 0.0              # simulated s since the task was created (all episodes)
+    #: (N,) activations the forces used at the end of the step (the excitation when the layout
+    #: has no activation_dynamics; zeros at a reset from rest)
+    activation: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def done(self) -> bool:
@@ -207,6 +210,8 @@ class MuscleTask:
         if back or not self._started:
             self.world.reset_state(self.start_position)
             self.world.set_excitation(np.zeros(self.num_muscles))
+            if self.world.activation_dynamics is not None:
+                self.world.set_activation(np.zeros(self.num_muscles))
         self._started = True
         self._episode += 1
         self._step = 0
@@ -217,7 +222,7 @@ class MuscleTask:
         return StepResult(episode=self._episode, step=0, target=target.copy(), point_mass=p,
                           distance=self._distance, reward=0.0, terminal=False, truncated=False,
                           excitation=np.zeros(0), muscle_force=self.world.muscle_forces(),
-                          sim_time=self.world.time)
+                          sim_time=self.world.time, activation=self.world.activation)
 
     def step(self, excitation) -> StepResult:
         """Hold `excitation` (N values; validated, clipped to [0,1]) for one control period."""
@@ -241,7 +246,8 @@ class MuscleTask:
         return StepResult(episode=self._episode, step=self._step, target=self._target.copy(),
                           point_mass=p, distance=new, reward=r, terminal=terminal,
                           truncated=truncated, excitation=a,
-                          muscle_force=self.world.muscle_forces(), sim_time=self.world.time)
+                          muscle_force=self.world.muscle_forces(), sim_time=self.world.time,
+                          activation=self.world.activation)
 
     def close(self):
         self.world.close()
