@@ -44,6 +44,7 @@ import time
 
 import pytest
 
+import ros_helpers
 from netns_helpers import (NodeProcess, PrivateNet, back_buffer_blocks, episode_rows, ip,
                            netns_ros_env, netns_unavailable, remove_stale)
 
@@ -55,14 +56,8 @@ TRAIN_STEPS = 200000     # a cap never reached here: the test ends the run (see 
 NAMESPACES = ('env_0', 'env_1')
 
 
-def wait_for(predicate, timeout, what, interval=0.1):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f'timed out after {timeout} s waiting for {what}')
+def wait_for(predicate, timeout, what):
+    return ros_helpers.wait_for(predicate, timeout, interval=0.1, what=what)
 
 
 def root_links() -> set:
