@@ -123,3 +123,77 @@ def write_all(run_dir, eval_result, env, threshold=None, title=''):
                                     eval_result.targets[:len(eval_result.trajectories)],
                                     run_dir / 'trajectories.png', anchors_of(env), unit, title))
     return [p for p in out if p is not None]
+
+
+# --- trajectory tracking (naf_agent_node.track) ---------------------------------------------
+def tracking_path(runs, out_png, anchors=None, unit=('mm', 1000.0), title=''):
+    """Achieved paths of each run (dict name -> cmc.TrackingRun) over the target, x-z plane
+    (3D layouts: projected)."""
+    plt = _plt()
+    k = unit[1]
+    fig, ax = plt.subplots(figsize=(6, 6))
+    runs = dict(runs)
+    first = next(iter(runs.values()))
+    tg = np.asarray(first.target) * k
+    ax.plot(tg[:, 0], tg[:, 2], '--', color='k', lw=1.5, label='target')
+    for i, (name, run) in enumerate(runs.items()):
+        p = np.asarray(run.achieved) * k
+        ax.plot(p[:, 0], p[:, 2], '-', color=f'C{i % 10}', lw=1,
+                label=f'{name} (RMSE {run.rmse * k:.3g} {unit[0]})')
+    ax.plot(tg[0, 0], tg[0, 2], 'o', color='k', ms=5)
+    lim_x, lim_z = ax.get_xlim(), ax.get_ylim()
+    if anchors is not None and len(anchors):       # anchors only as far as they fit the view
+        a = np.asarray(anchors) * k
+        ax.plot(a[:, 0], a[:, 2], 's', color='gray', label='anchors')
+        ax.set_xlim(lim_x)
+        ax.set_ylim(lim_z)
+    ax.set_aspect('equal', adjustable='box')
+    ax.set_xlabel(f'x ({unit[0]})')
+    ax.set_ylabel(f'z ({unit[0]})')
+    ax.set_title(title or 'path over target (x-z plane)', fontsize=9)
+    ax.legend(loc='best', fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def tracking_error(runs, out_png, unit=('mm', 1000.0), title=''):
+    """|P - target| over time for each run (dict name -> cmc.TrackingRun), log scale."""
+    plt = _plt()
+    k = unit[1]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i, (name, run) in enumerate(dict(runs).items()):
+        e = np.linalg.norm(np.asarray(run.achieved) - np.asarray(run.target), axis=1) * k
+        ax.plot(run.t[1:], np.maximum(e[1:], 1e-9), '-', color=f'C{i % 10}', lw=1, label=name)
+    ax.set_yscale('log')
+    ax.set_xlabel('time (s)')
+    ax.set_ylabel(f'tracking error ({unit[0]})')
+    ax.set_title(title or 'tracking error', fontsize=9)
+    ax.legend(loc='best', fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def excitation_heatmap(t, excitation, muscle_names, out_png, title=''):
+    """Excitations (steps x muscles) as a heat-map: muscles x time, colour 0 .. 1."""
+    plt = _plt()
+    t, u = np.asarray(t, dtype=np.float64), np.asarray(excitation, dtype=np.float64)
+    names = list(muscle_names)
+    fig, ax = plt.subplots(figsize=(8, 1.5 + 0.3 * len(names)))
+    dt = t[1] - t[0] if len(t) > 1 else 1.0
+    im = ax.imshow(u.T, aspect='auto', origin='lower', vmin=0.0, vmax=1.0, cmap='viridis',
+                   interpolation='nearest', extent=(t[0] - dt / 2, t[-1] + dt / 2,
+                                                    -0.5, len(names) - 0.5))
+    ax.set_yticks(range(len(names)))
+    ax.set_yticklabels(names)
+    ax.set_xlabel('time (s)')
+    ax.set_ylabel('muscle')
+    ax.set_title(title or 'excitation', fontsize=9)
+    fig.colorbar(im, ax=ax, label='excitation')
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png

@@ -286,8 +286,11 @@ def test_launch_sigint_mid_training_stops_every_node_and_saves_the_checkpoint(en
     csv = run / 'episodes_train.csv'
     try:
         g.wait_line(r'naf_agent_node.*train mode', 120)
-        wait_for(lambda: csv.is_file() and csv.stat().st_size > 200, 180, interval=0.5,
-                 what='training episodes')
+        try:
+            wait_for(lambda: csv.is_file() and csv.stat().st_size > 200, 180, interval=0.5,
+                     what='training episodes')
+        except AssertionError as err:
+            raise AssertionError(f'{err}; launch output:\n{g.output()[-4000:]}') from None
         if to == 'launch':
             g.proc.send_signal(signal.SIGINT)
         else:
