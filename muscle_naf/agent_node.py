@@ -251,8 +251,6 @@ class NafAgentNode(Node):
             # layout, published before its first feedback, has been checked against the pin.
             # It republishes this feedback after its feedback_timeout.
             return
-        s.layout_fresh = False
-        s.last_episode = fb.episode if fb.step == 0 else max(s.last_episode, fb.episode)
         now = time.monotonic()
         self.driver.heard(s.index, now)
         if self.driver.streams[s.index].episode < 0 and now - self.started < 10.0 and (
@@ -262,6 +260,9 @@ class NafAgentNode(Node):
             # would get only a small share of a short run): the simulator republishes the
             # feedback, and after 10 s the agent starts with whoever is there.
             return
+        # taken from here on: what the restart check above compares with
+        s.layout_fresh = False
+        s.last_episode = fb.episode if fb.step == 0 else max(s.last_episode, fb.episode)
         if fb.step == 0 and fb.ended_step > 0 and stream.obs is not None and \
                 (stream.episode, stream.step) == (fb.ended_episode, fb.ended_step - 1):
             # The previous episode's last feedback was lost: close it from the copy this

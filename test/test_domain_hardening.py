@@ -209,3 +209,21 @@ def test_a_simulator_restarted_with_another_layout_is_not_driven(tmp_path):
         watch.node.destroy_node()
     assert 'not driving this simulator' in outs[-1] and 'the pinned layout is back' in outs[-1], \
         outs[-1][-3000:]
+
+
+def test_feedback_held_back_at_start_up_is_not_taken_for_a_restart(tmp_path):
+    """The agent holds back the first feedback while not everyone listens (here it waits for
+    a second excitation subscriber that never comes, so for its 10 s); the simulator's
+    republished step 0 must then be taken, not mistaken for a restarted simulator's."""
+    watch = Watch()
+    agent = subprocess.Popen([executable('naf_agent_node'), '--ros-args', '-p', 'mode:=train',
+                              '-p', f'run_dir:={tmp_path}', '-p', 'excitation_subscribers:=2'],
+                             env=ros_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             text=True)
+    procs = [agent, sim('-p', 'feedback_timeout:=0.3')]
+    try:
+        watch.spin_until(lambda: watch.advanced_since(0.0), 40, 'training after the 10 s wait')
+    finally:
+        for p in reversed(procs):
+            stop(p, signal.SIGINT, timeout=20)
+        watch.node.destroy_node()
