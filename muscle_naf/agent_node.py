@@ -263,16 +263,14 @@ class NafAgentNode(Node):
         # taken from here on: what the restart check above compares with
         s.layout_fresh = False
         s.last_episode = fb.episode if fb.step == 0 else max(s.last_episode, fb.episode)
-        if fb.step == 0 and fb.ended_step > 0 and stream.obs is not None and \
-                (stream.episode, stream.step) == (fb.ended_episode, fb.ended_step - 1):
-            # The previous episode's last feedback was lost: close it from the copy this
-            # step 0 carries, then take the step 0.
-            ended = StepReport(fb.ended_episode, fb.ended_step, stream.target,
+        if fb.step == 0 and fb.ended_step > 0:
+            # the previous episode's last step, in case its own feedback was lost
+            ended = StepReport(fb.ended_episode, fb.ended_step, None,
                                from_point(fb.ended_point_mass), fb.ended_reward,
                                bool(fb.ended_terminal), bool(fb.ended_truncated),
                                float(fb.ended_distance), bool(fb.ended_terminal))
-            out = self.driver.handle(s.index, ended)
-            if out.kind == END:
+            out = self.driver.close_from_copy(s.index, ended)
+            if out is not None and out.kind == END:
                 self.ended_from_copy += 1
                 self.on_episode_end(s, out.end)
         report = StepReport(fb.episode, fb.step, from_point(fb.target).astype(np.float32),

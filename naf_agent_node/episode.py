@@ -32,6 +32,7 @@ the start; 'act' drives greedily and never finishes.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Callable
@@ -166,6 +167,15 @@ class EpisodeDriver:
         if kind == RESEND:
             return Outcome(RESEND, action=self.streams[stream].action)
         return Outcome(NOTHING)
+
+    def close_from_copy(self, stream: int, ended: StepReport) -> Outcome | None:
+        """A step 0 may carry a copy of the previous episode's last step (the ROS simulator's
+        StepFeedback.ended_*). If that step is the one this stream waits for (its own report
+        was lost), take it: the episode ends as if the report had arrived. None otherwise."""
+        s = self.streams[stream]
+        if s.obs is None or (s.episode, s.step) != (ended.episode, ended.step - 1):
+            return None
+        return self.handle(stream, dataclasses.replace(ended, target=s.target))
 
     def record(self, stream: int, r: StepReport) -> str:
         """Take a report: the stream's bookkeeping and, when it is the next step of a learned

@@ -1,4 +1,6 @@
 """The episode driver (naf_agent_node.episode) without ROS: a real NAFAgent, synthetic reports."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -299,3 +301,15 @@ def test_streams_keep_their_episodes_apart():
     driver.handle(1, report(0, 0))                 # stream 1 restarts; stream 0 goes on
     assert agent.episode_length(0) == 1 and agent.episode_length(1) == 0
     assert driver.handle(0, report(0, 2, end=True)).kind == END and agent.episodes == 1
+
+
+def test_a_lost_last_report_is_taken_from_the_copy_the_next_step_0_carries():
+    driver, agent, _, _ = make()
+    for k in range(3):                                  # steps 0..2 of episode 0; 3 is lost
+        assert driver.handle(0, report(0, k)).kind == ACT
+    copy = report(0, 3, end=True)
+    out = driver.close_from_copy(0, dataclasses.replace(copy, target=None))  # as the node has it
+    assert out.kind == END and (out.end.episode, out.end.steps, out.end.success) == (0, 3, True)
+    assert driver.close_from_copy(0, copy) is None      # once only: the episode is closed
+    assert driver.handle(0, report(1, 0)).kind == ACT   # the next episode goes on
+    assert agent.episodes == 1 and driver.faults['episodes_discarded'] == 0
