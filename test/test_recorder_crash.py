@@ -4,7 +4,8 @@ The main job's settings: `muscle_naf_bringup train --env point2d_6` with recordi
 recorder, 200 episodes per bag, MCAP), 8 s into training the recorder process gets kill -9,
 the bringup restarts it (same parameters: the new recorder writes <bag>_1 for the episode
 group whose folder the killed one left), the run is stopped with Ctrl-C once the new
-recorder has recorded for 2 s, bag_recover repairs the killed bag. Ground truth is the
+recorder's bag holds a whole episode (read while it is being written: the recorder flushes
+per episode) or after 60 s, bag_recover repairs the killed bag. Ground truth is the
 agent's episodes_train.csv (flushed once per episode, right after it published the
 EpisodeSummary): the file is polled every 10 ms, so the time a row was written is known to
 lie between two polls; an episode counts as ended when the poll that saw its row was. Every episode whose row was there more than
@@ -26,7 +27,7 @@ import time
 from ros_helpers import executable
 
 KILL_AFTER_S = 8.0      # of training (from the first episode row)
-AFTER_RESTART_S = 2.0   # the restarted recorder records this long before the run is stopped
+RESTART_WAIT_S = 60.0   # at most this long for the restarted recorder to record an episode
 POLL_S = 0.01
 
 
@@ -102,6 +103,36 @@ def bag_episodes(bags_dir):
     return summary, feedback, excitation, total
 
 
+def episodes_written(paths):
+    """Per episode of the MCAP files at paths, read as far as they are written (scan_mcap):
+    summary steps, StepFeedback steps, MuscleExcitation steps."""
+    from mcap_ros2.decoder import DecoderFactory
+    from muscle_naf.bag_storage import scan_mcap
+    summary, feedback, excitation = {}, collections.defaultdict(set), collections.defaultdict(set)
+    factory = DecoderFactory()
+    for path in paths:
+        scan = scan_mcap(path)
+        for channel_id, _t, data in scan.messages:
+            channel = scan.channels[channel_id]
+            rel = channel.topic.rsplit('/', 1)[-1]
+            if rel not in ('episode_summary', 'step_feedback', 'excitation'):
+                continue
+            msg = factory.decoder_for(channel.message_encoding,
+                                      scan.schemas[channel.schema_id])(data)
+            if rel == 'episode_summary':
+                summary[int(msg.episode)] = int(msg.steps)
+            elif rel == 'step_feedback':
+                feedback[int(msg.episode)].add(int(msg.step))
+            else:
+                excitation[int(msg.episode)].add(int(msg.step))
+    return summary, feedback, excitation
+
+
+def holds_whole_episode(paths):
+    summary, feedback, excitation = episodes_written(paths)
+    return any(whole(e, n, summary, feedback, excitation) for e, n in summary.items())
+
+
 def whole(episode, length, summary, feedback, excitation):
     return summary.get(episode) == length and feedback[episode] >= set(range(length + 1)) \
         and excitation[episode] >= set(range(length))
@@ -126,11 +157,15 @@ def test_sigkill_of_the_recorder_in_a_training_run(tmp_path):
                 t_kill = time.time()
                 os.kill(recorders[0], signal.SIGKILL)
                 killed = recorders[0]
+                before_kill = set((run / 'bags').rglob('*.mcap'))
             if killed is not None and restarted_recording(run / 'logs' / 'recorder0.log'):
-                t_restart = time.time()
-                while time.time() - t_restart < AFTER_RESTART_S:
+                t_restart = time.monotonic()
+                while time.monotonic() - t_restart < RESTART_WAIT_S and bringup.poll() is None:
                     watch.poll()
-                    time.sleep(POLL_S)
+                    new = sorted(set((run / 'bags').rglob('*.mcap')) - before_kill)
+                    if new and holds_whole_episode(new):
+                        break
+                    time.sleep(0.2)
                 break
             time.sleep(POLL_S)
         assert killed is not None, 'training did not start'
