@@ -18,16 +18,12 @@ Layout (``tracking_layout``): the layout with control_period T and, by default, 
 activation dynamics (activation.py; tau_act 10 ms, tau_deact 40 ms unless the layout sets its
 own); the physics substep is the layout's rule for that period unless given.
 
-Env (TrackingEnv, ids '<paper layout>_track'): flat Box observation, float32, in this order:
-
-    [r_k, r_{k+1}, ..., r_{k+L}]  (3 (L + 1) m: the current target and the next L = lookahead,
-                                   the last one repeated past the end)
-    P (3, m), dP/dt (3, m/s), activations (N, in [0, 1])
-
-positions use the layout's observation box (layout.observation_box: the anchors' bounding box,
-y in [-h, h] in 2D), velocities [-1, 1] m/s per axis; values outside are clipped (the
-observation only). Action: excitations, Box [0, 1]^N. reset(seed=s) draws the random trajectory
-from the env's np_random; reset(options={'trajectory': Trajectory or spec}) follows that one.
+Env (TrackingEnv, ids '<paper layout>_track'): flat Box observation, float32, of the components
+the env is made with (tracking_obs.py; default: the current target and the next 5, P, dP/dt,
+the activations; 30 values for point2d_6). Action: excitations, Box [0, 1]^N. reset(seed=s)
+draws the random trajectory from the env's np_random; reset(options={'trajectory': Trajectory
+or spec}) follows that one. Its evaluation_metric is 'tracking': evaluation scores the distance
+at every step (naf_agent_node.evaluation), not the final one.
 info: target (r_k), point_mass, velocity, distance (m), activations, excitation, muscle_force
 (N tensions), step, time (s since the start of the episode).
 """
@@ -41,21 +37,18 @@ from gymnasium import spaces
 
 from .activation import TAU_ACT, TAU_DEACT
 from .domain import MotionDomain
-from .layout import Layout, load_layout, observation_box
+from .layout import Layout, load_layout
 from .muscles import validate_excitation
 from .physics import MuscleWorld
 from .static_opt import StaticOptimizationController
 from .task import EpisodeDoneError, StepResult
+from .tracking_obs import DEFAULT_COMPONENTS, LOOKAHEAD, TrackingObservation, check_components
 from .trajectories import Trajectory, check_domain, parse_spec, random_smooth
 
 #: Control period (s) of tracking episodes.
 TRACK_PERIOD = 0.01
-#: Targets ahead of the current one in the observation.
-LOOKAHEAD = 5
 #: Distance (m) that costs a reward of -1 per step.
 REWARD_SCALE = 1e-3
-#: Velocity bound (m/s) of the observation box.
-VELOCITY_BOX = 1.0
 
 
 def tracking_reward(distance: float, scale: float = REWARD_SCALE) -> float:
@@ -204,44 +197,28 @@ class TrackingTask:
 
 
 # --- Gymnasium ------------------------------------------------------------------------------
-def observation_bounds(layout: Layout, lookahead: int = LOOKAHEAD):
-    """(low, high) float32 of the tracking observation (module doc)."""
-    lo, hi = observation_box(layout.anchors, layout.dimension)
-    n, v = layout.num_muscles, np.full(3, VELOCITY_BOX, np.float32)
-    low = np.concatenate([np.tile(lo, lookahead + 2), -v, np.zeros(n, np.float32)])
-    high = np.concatenate([np.tile(hi, lookahead + 2), v, np.ones(n, np.float32)])
-    return low.astype(np.float32), high.astype(np.float32)
-
-
-def tracking_observation(task: TrackingTask, lookahead: int, low, high) -> np.ndarray:
-    """The observation of the task's current state (module doc), clipped to (low, high)."""
-    w = task.world
-    obs = np.concatenate([task.upcoming(lookahead + 1).ravel(), w.position, w.velocity,
-                          w.activation])
-    return np.clip(obs, low, high).astype(np.float32)
-
-
 class TrackingEnv(gym.Env):
     """Gymnasium env of TrackingTask (module doc)."""
 
     metadata = {'render_modes': []}
+    evaluation_metric = 'tracking'
 
-    def __init__(self, layout='point2d_6', lookahead: int = LOOKAHEAD,
-                 control_period: float = TRACK_PERIOD, activation_dynamics=True,
-                 substep: float | None = None, reward_scale: float = REWARD_SCALE,
+    def __init__(self, layout='point2d_6', observation=DEFAULT_COMPONENTS,
+                 lookahead: int = LOOKAHEAD, control_period: float = TRACK_PERIOD,
+                 activation_dynamics=True, substep: float | None = None, reward_scale: float = REWARD_SCALE,
                  random_options: dict | None = None, render_mode=None):
         if render_mode is not None:
             raise ValueError('TrackingEnv has no render modes')
         self.render_mode = None
-        if int(lookahead) != lookahead or lookahead < 0:
-            raise ValueError(f'lookahead must be an integer >= 0, got {lookahead!r}')
-        self.lookahead = int(lookahead)
+        observation, lookahead = check_components(observation, lookahead)  # before PyBullet
         self.task = TrackingTask(layout, control_period=control_period,
                                  activation_dynamics=activation_dynamics, substep=substep,
                                  reward_scale=reward_scale, random_options=random_options)
         self.layout = self.task.layout
-        self._low, self._high = observation_bounds(self.layout, self.lookahead)
-        self.observation_space = spaces.Box(self._low, self._high, dtype=np.float32)
+        self._observe = TrackingObservation(self.layout, observation, lookahead)
+        self.components, self.lookahead = self._observe.components, self._observe.lookahead
+        self.observation_space = spaces.Box(self._observe.low, self._observe.high,
+                                            dtype=np.float32)
         self.action_space = spaces.Box(0.0, 1.0, shape=(self.layout.num_muscles,),
                                        dtype=np.float32)
 
@@ -250,7 +227,7 @@ class TrackingEnv(gym.Env):
         return self.task.domain
 
     def observation(self) -> np.ndarray:
-        return tracking_observation(self.task, self.lookahead, self._low, self._high)
+        return self._observe(self.task)
 
     def _info(self, r: TrackingStep) -> dict:
         return {'target': r.target, 'point_mass': r.point_mass, 'velocity': r.velocity,

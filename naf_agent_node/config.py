@@ -22,6 +22,8 @@ from typing import Any, Iterable
 import yaml
 
 DEFAULT_CONFIG_PATH = pathlib.Path(__file__).resolve().parent.parent / 'config' / 'agent.yaml'
+#: The shipped config of tracking envs (<layout>_track), chosen by the env (envutil).
+TRACK_CONFIG_PATH = DEFAULT_CONFIG_PATH.with_name('agent_track.yaml')
 
 
 class ConfigError(ValueError):
@@ -79,6 +81,11 @@ class AgentConfig:
     curriculum_success_rate: float = 0.9        # shrink when the window's rate reaches this
     curriculum_factor: float = 0.8              # new threshold = old * factor
     curriculum_min_threshold: float = 0.0       # floor (0 = none; env units)
+    # --- observation ---
+    observation: list[str] = field(default_factory=lambda: ['target'])  # what the agent
+                                     # observes in a tracking env (muscle_sim_node.tracking_obs
+                                     # components); reaching envs observe the target only
+    lookahead: int = 5               # targets ahead of the current one ('targets', 'errors')
     # --- bookkeeping ---
     checkpoint_interval: int = 10000            # env steps between periodic checkpoints
     checkpoint_buffer: bool = True              # store the back buffer in checkpoints
@@ -140,6 +147,11 @@ class AgentConfig:
         need(self.checkpoint_interval >= 0, 'checkpoint_interval', 'must be >= 0 (0 = final only)')
         need(self.num_threads >= 1, 'num_threads', 'must be >= 1')
         need(self.log_interval >= 1, 'log_interval', 'must be >= 1')
+        from muscle_sim_node.tracking_obs import check_components
+        try:
+            check_components(self.observation, self.lookahead)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
         return self
 
     def to_json(self) -> str:
@@ -216,6 +228,12 @@ def _coerce(key: str, value: Any, source: str) -> Any:
         if not isinstance(value, str):
             raise ConfigError(f'{where}: expected a string')
         return value
+    if hint == list[str]:
+        if isinstance(value, str):
+            value = [value]
+        if not isinstance(value, list) or not all(isinstance(x, str) for x in value):
+            raise ConfigError(f'{where}: expected a list of names like [targets, velocity]')
+        return list(value)
     if typing.get_origin(hint) is list:
         if isinstance(value, int) and not isinstance(value, bool):
             value = [value]

@@ -1,5 +1,6 @@
 """Gymnasium env helpers shared by train/evaluate/bench: creation (env ids, layout paths and
-names: make_env), threshold hook, units."""
+names: make_env; the env an agent config observes: make_agent_env, and the config an env
+takes by default: default_config_for), threshold hook, units."""
 from __future__ import annotations
 
 import importlib
@@ -58,6 +59,42 @@ def make_env(name: str, **kwargs):
     return env
 
 
+def is_tracking_env(env) -> bool:
+    """The env is a tracking env (muscle_sim_node.tracking.TrackingEnv, ids <layout>_track)."""
+    return getattr(env.unwrapped, 'evaluation_metric', None) == 'tracking'
+
+
+def default_config_for(name: str):
+    """The agent config an env takes when the user names none: config/agent_track.yaml for a
+    tracking env, None (config/agent.yaml) for any other."""
+    from .config import TRACK_CONFIG_PATH
+    env = make_env(name)
+    try:
+        return TRACK_CONFIG_PATH if is_tracking_env(env) else None
+    finally:
+        env.close()
+
+
+def make_agent_env(name: str, cfg, **kwargs):
+    """make_env(name) for an agent with config cfg: a tracking env observes cfg.observation
+    with cfg.lookahead (muscle_sim_node.tracking_obs); any other env observes what it observes
+    (ours: the target), so a config with another observation is refused (EnvError)."""
+    env = make_env(name, **kwargs)
+    if is_tracking_env(env):
+        u = env.unwrapped
+        if (tuple(cfg.observation), cfg.lookahead) == (u.components, u.lookahead):
+            return env
+        env.close()
+        return make_env(name, observation=list(cfg.observation), lookahead=cfg.lookahead,
+                        **kwargs)
+    if list(cfg.observation) != ['target']:
+        env.close()
+        raise EnvError(f'observation={list(cfg.observation)}: {name!r} is a reaching env, which '
+                       f'observes the target only (observation components are for tracking '
+                       f'envs, <layout>_track)')
+    return env
+
+
 def env_label(env, name: str) -> str:
     """A short file-name-safe label for an env made from ``name`` (its spec id)."""
     import re
@@ -112,7 +149,7 @@ except ImportError:  # pragma: no cover
     SuccessThresholdWrapper = None
 
 
-def make_curriculum_env(env_id: str):
+def make_curriculum_env(env_id: str, cfg=None):
     """An env whose success threshold the trainer can move (d_thres curriculum).
 
     Envs with their own ``set_success_threshold`` (ours: MuscleEnv) are returned as they are:
@@ -120,7 +157,7 @@ def make_curriculum_env(env_id: str):
     ``info['distance']`` get our SuccessThresholdWrapper (their own threshold disabled with
     ``success_threshold=1e-12`` at creation).
     """
-    base = make_env(env_id)
+    base = make_env(env_id) if cfg is None else make_agent_env(env_id, cfg)
     if callable(getattr(base.unwrapped, 'set_success_threshold', None)):
         return base
     thr = get_success_threshold(base)

@@ -6,7 +6,10 @@ end (the first of ``success_keys`` in the last info: by default ``is_success``, 
 Stable-Baselines3 reads, then ``success``, our envs' own) and the final distance from
 ``info[distance_key]`` (default ``distance``; the env's unit, ours: m) where the env reports
 one. The summary's ``metric`` says which it is: 'distance' (rmse, mean, ... of the final
-distances) or, for an env without a distance, 'return' (no distance statistics at all).
+distances), 'tracking' (an env whose ``evaluation_metric`` is 'tracking', e.g. TrackingEnv: the
+distance at every step after the reset, i.e. the error along the whole path: rmse, mean, p95,
+max over all steps, and the mean and worst of the episodes' own RMSEs; no success rate) or, for
+an env without a distance, 'return' (no distance statistics at all).
 """
 from __future__ import annotations
 
@@ -51,6 +54,7 @@ class EvalResult:
     extra: dict = field(default_factory=dict)
     distance_key: str = DISTANCE_KEY
     success_key: str | None = None                    # the key the flags were read from
+    path_errors: list = field(default_factory=list)   # tracking: per episode, (steps,) distances
 
     def summary(self, threshold: float | None = None) -> dict:
         """metric 'distance': n, rmse, mean, median, p95, max, success_rate (final distance
@@ -58,7 +62,9 @@ class EvalResult:
         distance_key (looked for), env_success_rate and success_key (when the env reports a
         flag), mean_return, mean_length."""
         n = len(self.returns)
-        if self.final_distances:
+        if self.path_errors:
+            s = {'metric': 'tracking', 'n': n, **summarize_path_errors(self.path_errors)}
+        elif self.final_distances:
             s = {'metric': 'distance', **summarize_final_distances(self.final_distances,
                                                                     threshold)}
             if len(self.final_distances) != n:
@@ -75,10 +81,30 @@ class EvalResult:
         return s
 
 
+def summarize_path_errors(errors) -> dict:
+    """Tracking statistics of per-episode arrays of per-step distances: rmse, mean, p95, max over
+    all steps, episode_rmse_mean and episode_rmse_max (of the episodes' own RMSEs), steps."""
+    per = [np.asarray(e, dtype=np.float64).reshape(-1) for e in errors]
+    d = np.concatenate(per) if per else np.zeros(0)
+    if d.size == 0:
+        nan = float('nan')
+        return {'steps': 0, 'rmse': nan, 'mean': nan, 'p95': nan, 'max': nan,
+                'episode_rmse_mean': nan, 'episode_rmse_max': nan}
+    ep = np.array([math.sqrt(np.mean(e ** 2)) for e in per if e.size])
+    return {'steps': int(d.size), 'rmse': float(math.sqrt(np.mean(d ** 2))),
+            'mean': float(np.mean(d)), 'p95': float(np.percentile(d, 95)),
+            'max': float(np.max(d)), 'episode_rmse_mean': float(ep.mean()),
+            'episode_rmse_max': float(ep.max())}
+
+
 def summary_line(summary: dict, unit=('m', 1.0)) -> str:
     """One line for people: the metric reported and its numbers (distances in ``unit``)."""
     key, label, k = summary.get('distance_key'), unit[0], unit[1]
-    if summary.get('metric') == 'distance':
+    if summary.get('metric') == 'tracking':
+        parts = [f"metric: tracking error at every step (info['{key}'])",
+                 f"{summary['n']} episodes", f"RMSE {summary['rmse'] * k:.3g} {label}",
+                 f"p95 {summary['p95'] * k:.3g} {label}", f"max {summary['max'] * k:.3g} {label}"]
+    elif summary.get('metric') == 'distance':
         parts = [f"metric: final distance (info['{key}'])", f"{summary['n']} episodes",
                  f"RMSE {summary['rmse'] * k:.3g} {label}",
                  f"mean {summary['mean'] * k:.3g} {label}"]
@@ -135,22 +161,28 @@ def run_episodes(env, policy: Callable, episodes: int, seed: int | None = 0,
     """Run ``episodes`` full episodes with ``policy``; keep the first few trajectories.
     ``success_keys``: info keys of the env's success flag, the first present is used."""
     res = EvalResult(distance_key=distance_key)
+    tracking = getattr(env.unwrapped, 'evaluation_metric', None) == 'tracking'
     for ep in range(episodes):
         opts = reset_options(ep) if reset_options is not None else None
         obs, info = env.reset(seed=(None if seed is None else seed + ep), options=opts)
         res.targets.append(np.asarray(obs, dtype=np.float64)[:3].tolist())
         traj = [list(info['point_mass'])] if (ep < keep_trajectories and 'point_mass' in info) else None
         ret, steps, last = 0.0, 0, info
+        path = [] if tracking else None
         while True:
             obs, r, term, trunc, last = env.step(policy(obs))
             ret += float(r)
             steps += 1
+            if path is not None and distance_key in last:
+                path.append(float(last[distance_key]))
             if traj is not None and 'point_mass' in last:
                 traj.append(list(last['point_mass']))
             if term or trunc:
                 break
         if distance_key in last:
             res.final_distances.append(float(last[distance_key]))
+        if path:
+            res.path_errors.append(np.asarray(path))
         key, flag = _success_flag(last, success_keys)
         if key is not None:
             res.success_key = res.success_key or key

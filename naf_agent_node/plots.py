@@ -62,7 +62,8 @@ def learning_curve(csv_path, out_png, unit=('mm', 1000.0), title=''):
     return out_png
 
 
-def error_histogram(distances, out_png, unit=('mm', 1000.0), threshold=None, title=''):
+def error_histogram(distances, out_png, unit=('mm', 1000.0), threshold=None, title='',
+                    what=('final distance', 'episodes')):
     plt = _plt()
     d = np.asarray(distances) * unit[1]
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -71,8 +72,8 @@ def error_histogram(distances, out_png, unit=('mm', 1000.0), threshold=None, tit
         ax.axvline(threshold * unit[1], color='C3', ls='--', label='success threshold')
         ax.legend()
     rmse = float(np.sqrt(np.mean(d ** 2))) if d.size else float('nan')
-    ax.set_xlabel(f'final distance ({unit[0]})')
-    ax.set_ylabel('episodes')
+    ax.set_xlabel(f'{what[0]} ({unit[0]})')
+    ax.set_ylabel(what[1])
     ax.set_title(f'{title} RMSE {rmse:.3g} {unit[0]}, n={d.size}'.strip())
     fig.tight_layout()
     fig.savefig(out_png, dpi=110)
@@ -115,9 +116,14 @@ def write_all(run_dir, eval_result, env, threshold=None, title=''):
     csv_path = run_dir / 'episodes.csv'
     if csv_path.exists():
         out.append(learning_curve(csv_path, run_dir / 'learning_curve.png', unit, title))
-    if eval_result is not None and eval_result.final_distances:
+    if eval_result is not None and eval_result.path_errors:      # tracking: every step's error
+        out.append(error_histogram(np.concatenate(eval_result.path_errors),
+                                   run_dir / 'error_histogram.png', unit, None, title,
+                                   what=('tracking error', 'steps')))
+    elif eval_result is not None and eval_result.final_distances:
         out.append(error_histogram(eval_result.final_distances, run_dir / 'error_histogram.png',
                                    unit, threshold, title))
+    if eval_result is not None and eval_result.final_distances:
         if eval_result.trajectories:
             out.append(trajectories(eval_result.trajectories,
                                     eval_result.targets[:len(eval_result.trajectories)],

@@ -10,12 +10,13 @@ CSV file (trajectories.load_csv, resampled to the control period) or a spec stri
 either way checked against the layout's motion domain (points more than 2 mm outside it are
 refused). --control-period: s (default: the env's, 10 ms).
 
---checkpoint: the agent (noise off) is the tracker. A checkpoint with obs_dim 3 (a reaching
-agent) runs feed-forward: at step k it observes only the target r_{k+lead} (default lead 0:
-r_k, the current target; lead 1: r_{k+1}, the target the step is scored against, as the
-static-optimisation baseline uses), clipped to its own observation box; P is never reset along
-the way. A checkpoint whose obs_dim equals the tracking env's observation size observes the
-tracking env's observation (tracking.TrackingEnv). Both baselines (static_opt, cmc) run on the
+--checkpoint: the agent (noise off) is the tracker. A checkpoint whose config observes the
+target only (observation [target]: every reaching agent) runs feed-forward: at step k it
+observes only the target r_{k+lead} (default lead 0: r_k, the current target; lead 1:
+r_{k+1}, the target the step is scored against, as the static-optimisation baseline uses),
+clipped to its own observation box; P is never reset along the way. Any other checkpoint
+observes the tracking env made with its config's observation components and lookahead
+(muscle_sim_node.tracking_obs). Both baselines (static_opt, cmc) run on the
 same trajectory for comparison. --baseline X (no checkpoint): that baseline alone.
 
 Outputs in --out (default runs/track/<env>-<time>):
@@ -110,10 +111,14 @@ def _parse(argv):
     return args
 
 
-def _make_env(name: str, control_period):
+def _make_env(name: str, control_period, agent=None):
+    """The tracking env; for an agent that observes more than the target, made with its config's
+    observation components and lookahead (stored in the checkpoint)."""
     from .envutil import EnvError, make_env
     from muscle_sim_node.tracking import TrackingEnv
     kw = {} if control_period is None else {'control_period': control_period}
+    if agent is not None and list(agent.config.observation) != ['target']:
+        kw.update(observation=list(agent.config.observation), lookahead=agent.config.lookahead)
     try:
         env = make_env(name, **kw)
     except EnvError as e:
@@ -142,7 +147,7 @@ class AgentTracker:
 
     def __init__(self, agent, env, lead: int = 0):
         self.agent, self.env, self.lead = agent, env.unwrapped, int(lead)
-        self.feed_forward = agent.obs_dim == 3
+        self.feed_forward = list(agent.config.observation) == ['target']
         self.name = 'agent (feed-forward)' if self.feed_forward else 'agent'
         if self.feed_forward and agent.obs_low is not None:
             self._box = (np.asarray(agent.obs_low, np.float64),
@@ -162,7 +167,7 @@ class AgentTracker:
         return np.asarray(self.agent.act(self.observation(task), explore=False), np.float64)
 
 
-def _load_agent(path: str, env, lead: int) -> AgentTracker:
+def _load_agent(path: str):
     from .agent import NAFAgent
     if not os.path.isfile(path):
         raise CliError(f'{path}: no such checkpoint file')
@@ -170,18 +175,24 @@ def _load_agent(path: str, env, lead: int) -> AgentTracker:
         agent = NAFAgent.load(path)
     except Exception as e:  # noqa: BLE001 - CheckpointError, or anything torch.load raises
         raise CliError(f'checkpoint does not load: {_one_line(e)}') from None
-    n_obs = int(env.observation_space.shape[0])
-    n_act = int(env.action_space.shape[0])
-    if agent.act_dim != n_act:
-        raise CliError(f'{path}: agent has act_dim={agent.act_dim}; env has {n_act} muscles')
-    if agent.obs_dim not in (3, n_obs):
-        raise CliError(f'{path}: agent has obs_dim={agent.obs_dim}; expected 3 (a reaching '
-                       f'agent, run feed-forward) or {n_obs} (the tracking observation)')
     try:
         import torch
         torch.set_num_threads(agent.config.num_threads)
     except Exception:  # noqa: BLE001 - thread count already fixed in this process
         pass
+    return agent
+
+
+def _tracker(agent, env, path: str, lead: int) -> AgentTracker:
+    n_obs = int(env.observation_space.shape[0])
+    n_act = int(env.action_space.shape[0])
+    if agent.act_dim != n_act:
+        raise CliError(f'{path}: agent has act_dim={agent.act_dim}; env has {n_act} muscles')
+    observation = list(agent.config.observation)
+    expected = 3 if observation == ['target'] else n_obs
+    if agent.obs_dim != expected:
+        raise CliError(f'{path}: agent has obs_dim={agent.obs_dim}; its observation '
+                       f'{observation} has {expected} values in this env')
     return AgentTracker(agent, env, lead)
 
 
@@ -213,13 +224,14 @@ def main(argv=None) -> int:
     try:
         args = _parse(argv)
         _quiet_import_pybullet()
-        env = _make_env(args.env, args.control_period)
+        agent = _load_agent(args.checkpoint) if args.checkpoint else None
+        env = _make_env(args.env, args.control_period, agent)
         task = env.unwrapped.task
         traj = _load_trajectory(args.trajectory, task)
         if len(traj.resample(task.period)) < 2:
             raise CliError(f'trajectory {args.trajectory!r} is shorter than one control period '
                            f'({task.period:g} s)')
-        tracker = _load_agent(args.checkpoint, env, args.lead) if args.checkpoint else None
+        tracker = _tracker(agent, env, args.checkpoint, args.lead) if agent else None
         out = pathlib.Path(args.out) if args.out else \
             pathlib.Path('runs', 'track', f'{args.env}-{time.strftime("%Y%m%d-%H%M%S")}')
         try:

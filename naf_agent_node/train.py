@@ -5,13 +5,17 @@
         [--eval-episodes 500] [--success-key KEY] [--distance-key KEY] [--no-plots] [--quiet]
 
 ``--env``: a Gymnasium env id, a layout YAML path or a layout name on $MUSCLE_NAF_LAYOUT_PATH
-or in config/layouts (envutil.make_env). ``--steps`` is the TOTAL env-step budget (a resumed
+or in config/layouts (envutil.make_env). Without ``--config`` a tracking env (<layout>_track)
+trains with config/agent_track.yaml, any other with config/agent.yaml; the config's
+observation decides what a tracking env shows the agent (envutil.make_agent_env) and is stored
+in the checkpoint. ``--steps`` is the TOTAL env-step budget (a resumed
 run continues up to it). Writes to the run dir (default runs/<env>_s<seed>_<time>):
 episodes.csv (one row per episode), checkpoints/ (periodic, every ``checkpoint_interval``
 steps, at the next episode end), checkpoint_final.pt, eval.json (+ eval_distances.npy) and PNG
 plots. The evaluation's ``metric`` (in eval.json and the JSON printed on stdout; one line on
-stderr says it too) is 'distance' for an env that reports info[--distance-key], else 'return'
-(with the env's own success rate either way). A non-finite loss/action stops training with a
+stderr says it too) is 'tracking' for a tracking env (the error at every step), 'distance' for an env that reports
+info[--distance-key] (the final one), else 'return' (with the env's own success rate either
+way). A non-finite loss/action stops training with a
 message and checkpoint_nonfinite.pt (weights from before the bad step); exit code 3.
 Bad arguments or config: one line on stderr, exit code 2.
 """
@@ -232,7 +236,9 @@ def build_parser():
                         'layout name')
     p.add_argument('--steps', type=int, default=100_000, help='total env steps')
     p.add_argument('--seed', type=int, default=0)
-    p.add_argument('--config', default=None, help='YAML config (default config/agent.yaml)')
+    p.add_argument('--config', default=None,
+                   help='YAML config (default: config/agent.yaml; tracking envs '
+                        'config/agent_track.yaml)')
     p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                    help='override one config key (repeatable)')
     p.add_argument('--run-dir', default=None)
@@ -263,35 +269,40 @@ def _run(args) -> int:
     import torch
     from .agent import NAFAgent, NonFiniteError
     from .checkpoints import CheckpointError, read_checkpoint
-    from .envutil import (EnvError, distance_unit, env_dims, env_label, get_success_threshold,
-                          make_curriculum_env, make_env)
+    from .envutil import (EnvError, default_config_for, distance_unit, env_dims, env_label,
+                          get_success_threshold, is_tracking_env, make_agent_env,
+                          make_curriculum_env)
     from .evaluation import agent_policy, evaluate_agent, out_of_domain_test, summary_line
 
     try:
-        eval_env = make_env(args.env)
-    except EnvError as e:
-        raise CliError(str(e)) from None
-    obs_dim, act_dim, _, _ = env_dims(eval_env)
-    if args.resume:
-        try:
-            st = read_checkpoint(args.resume)
-            from .config import AgentConfig
-            cfg = AgentConfig.from_json(st['config_json'])
-            if args.config:
-                cfg = load_agent_config(args.config)
-            cfg = parse_overrides(args.set, cfg)
-            agent = NAFAgent.load(args.resume, config=cfg)
-        except CheckpointError as e:
-            raise CliError(str(e)) from None
-        if (agent.obs_dim, agent.act_dim) != (obs_dim, act_dim):
-            raise CliError(f'{args.resume}: checkpoint is for obs_dim={agent.obs_dim}, '
-                           f'act_dim={agent.act_dim}; env {args.env} has {obs_dim}, {act_dim}')
-    else:
-        cfg = load_agent_config(args.config, args.set)
-        agent = NAFAgent.for_env(eval_env, cfg, seed=args.seed)
-    torch.set_num_threads(cfg.num_threads)
-    try:
-        env = make_curriculum_env(args.env) if cfg.curriculum else make_env(args.env)
+        if args.resume:
+            try:
+                st = read_checkpoint(args.resume)
+                from .config import AgentConfig
+                cfg = AgentConfig.from_json(st['config_json'])
+                if args.config:
+                    cfg = load_agent_config(args.config)
+                cfg = parse_overrides(args.set, cfg)
+            except CheckpointError as e:
+                raise CliError(str(e)) from None
+        else:
+            cfg = load_agent_config(args.config or default_config_for(args.env), args.set)
+        eval_env = make_agent_env(args.env, cfg)
+        obs_dim, act_dim, _, _ = env_dims(eval_env)
+        if args.resume:
+            try:
+                agent = NAFAgent.load(args.resume, config=cfg)
+            except CheckpointError as e:
+                raise CliError(str(e)) from None
+            if (agent.obs_dim, agent.act_dim) != (obs_dim, act_dim):
+                raise CliError(f'{args.resume}: checkpoint is for obs_dim={agent.obs_dim}, '
+                               f'act_dim={agent.act_dim}; env {args.env} has {obs_dim}, '
+                               f'{act_dim}')
+        else:
+            agent = NAFAgent.for_env(eval_env, cfg, seed=args.seed)
+        torch.set_num_threads(cfg.num_threads)
+        env = make_curriculum_env(args.env, cfg) if cfg.curriculum else \
+            make_agent_env(args.env, cfg)
     except EnvError as e:
         raise CliError(str(e)) from None
     label = env_label(eval_env, args.env)
@@ -323,7 +334,9 @@ def _run(args) -> int:
             result['eval']['threshold'] = paper_threshold
             np.save(run_dir / 'eval_distances.npy', np.asarray(ev.final_distances))
         result['eval']['wall_s'] = time.perf_counter() - t
-    if args.ood_episodes:
+    if args.ood_episodes and is_tracking_env(eval_env):
+        result['out_of_domain'] = {'skipped': 'a tracking env (the test sets reaching targets)'}
+    elif args.ood_episodes:
         result['out_of_domain'] = out_of_domain_test(eval_env, agent_policy(agent),
                                                      episodes=args.ood_episodes)
     (run_dir / 'eval.json').write_text(json.dumps(result, indent=1))

@@ -142,10 +142,12 @@ def test_tracking_observation_checkpoint(tmp_path, capfd):
     import gymnasium as gym
     import muscle_sim_node.envs  # noqa: F401
     from naf_agent_node.agent import NAFAgent
+    from naf_agent_node.config import AgentConfig
     env = gym.make(ENV)
     n_obs = env.observation_space.shape[0]
     path = tmp_path / 'trk.pt'
-    NAFAgent.for_env(env, seed=1).save(path)
+    cfg = AgentConfig(observation=list(env.unwrapped.components)).validate()
+    NAFAgent.for_env(env, cfg, seed=1).save(path)
     env.close()
     d = tmp_path / 'out'
     rc, out, err = _main(capfd, '--env', ENV, '--trajectory', CIRCLE, '--checkpoint', str(path),

@@ -1,0 +1,38 @@
+# NAF agent hyper-parameters for trajectory tracking (<layout>_track envs): what
+# `python -m naf_agent_node.train --env point2d_6_track` uses when no --config is given.
+# Same keys as config/agent.yaml (every key not set here takes the built-in default of
+# naf_agent_node/config.py, not agent.yaml's). docs/TRACKING.md has what each choice measured.
+network:
+  hidden_mu: [128, 128]
+  hidden_v: [32, 32]
+  hidden_l: [32, 32]
+  mu_slope: 0.1
+  l_diag: softplus
+  obs_normalize: true
+observation:
+  observation: [errors, velocity, activations]   # muscle_sim_node/tracking_obs.py
+  lookahead: 5
+learning:
+  lr: 0.01
+  lr_end: 0.0005
+  lr_decay_steps: 200000
+  gamma: 0.99
+  batch_size: 32
+  warmup_steps: 200
+  backward: cpp
+replay:                     # no hindsight: a tracking step's goal is a whole path, not a point
+  hindsight: false
+  buffer_capacity: 100000
+  episode_buffer_capacity: 5000
+exploration:
+  ou_theta: 0.35
+  ou_sigma_start: 0.35
+  ou_sigma_end: 0.02
+  ou_anneal_steps: 100000
+  ou_dt: 0.1
+run:
+  checkpoint_interval: 50000
+  checkpoint_buffer: false
+  pipeline: true
+  num_threads: 1
+  log_interval: 1000
