@@ -22,7 +22,7 @@ episode; real CDR bytes), one bag of 200 episodes per candidate:
 - paced: `--rate` messages/s for `--seconds` s; every 50 ms the size of each file is noted
   (what a SIGKILL at that instant leaves: the kernel has it, the process's buffers are lost;
   the writers only append, so the file then was a prefix of the final one). Afterwards each
-  prefix is read with bag_storage.scan_mcap (what bag_recover reads): messages written but
+  prefix is read with bag_scan.scan_mcap (what bag_recover reads): messages written but
   not readable (mean, max), the age of the oldest such message (max), and episodes that had
   ended more than 1 s before the instant but are not whole in what is readable (total).
 
@@ -51,7 +51,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from muscle_naf.bag_common import build_typestore  # noqa: E402
-from muscle_naf.bag_storage import BagSink, FileSyncer, McapBagWriter, scan_mcap  # noqa: E402
+from muscle_naf.bag_scan import scan_mcap  # noqa: E402
+from muscle_naf.bag_storage import BagSink, FileSyncer, McapBagWriter  # noqa: E402
 
 HOLD_S = 0.05
 TICK_S = 0.05

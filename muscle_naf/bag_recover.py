@@ -29,9 +29,9 @@ import sqlite3
 import sys
 
 from muscle_naf.bag_common import CD_PREFIX, BagError, fail, one_line
-from muscle_naf.bag_storage import (McapScan, NotMcap, TopicInfo, embedded_text, lock_storage,
-                                    mcap_tail_ok, metadata_dict, scan_mcap,
-                                    serialized_metadata, write_metadata)
+from muscle_naf.bag_scan import McapScan, NotMcap, mcap_tail_ok, scan_mcap, serialized_metadata
+from muscle_naf.bag_storage import (TopicInfo, embedded_text, lock_storage, metadata_dict,
+                                    write_metadata)
 
 PROG = 'bag_recover'
 STORAGE_SUFFIXES = ('.mcap', '.db3')

@@ -19,7 +19,8 @@ import pytest
 from muscle_naf import bag_fake_stack as fake
 from muscle_naf import bag_recover
 from muscle_naf.bag_common import CD_PREFIX, build_typestore, read_bag, read_custom_data
-from muscle_naf.bag_storage import BagSink, scan_mcap
+from muscle_naf.bag_scan import scan_mcap
+from muscle_naf.bag_storage import BagSink
 
 EPISODES, STEPS = 6, 4
 

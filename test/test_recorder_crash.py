@@ -107,7 +107,7 @@ def episodes_written(paths):
     """Per episode of the MCAP files at paths, read as far as they are written (scan_mcap):
     summary steps, StepFeedback steps, MuscleExcitation steps."""
     from mcap_ros2.decoder import DecoderFactory
-    from muscle_naf.bag_storage import scan_mcap
+    from muscle_naf.bag_scan import scan_mcap
     summary, feedback, excitation = {}, collections.defaultdict(set), collections.defaultdict(set)
     factory = DecoderFactory()
     for path in paths:
