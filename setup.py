@@ -8,7 +8,7 @@ PACKAGE = 'muscle_naf'
 setup(
     name=PACKAGE,
     version='0.1.0',
-    packages=['muscle_sim_node', 'naf_agent_node', 'muscle_naf'],
+    packages=['muscle_sim_node', 'muscle_sim_node.skeleton', 'naf_agent_node', 'muscle_naf'],
     # the C++ update kernel's source, compiled at first use (naf_agent_node/kernel.py)
     package_data={'naf_agent_node': ['csrc/*.cpp']},
     data_files=[
@@ -17,6 +17,7 @@ setup(
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
         ('share/' + PACKAGE + '/config/layouts', glob('config/layouts/*.yaml')),
+        ('share/' + PACKAGE + '/config/models', glob('config/models/*.yaml')),
         ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
     ],
     install_requires=['setuptools'],

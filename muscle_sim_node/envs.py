@@ -152,3 +152,6 @@ def register_envs():
 
 
 register_envs()
+
+# Skeleton models (muscle_sim_node/skeleton, docs/SKELETON.md) register their ids too: arm2d_6.
+from . import skeleton as _skeleton  # noqa: E402,F401

@@ -201,8 +201,9 @@ def set_success_threshold(env, value: float) -> bool:
 
 
 def distance_unit(env) -> tuple[str, float]:
-    """(label, factor) to display distances: our envs are in metres -> mm."""
-    if getattr(env.unwrapped, 'layout', None) is not None:
+    """(label, factor) to display distances: our envs (point-mass layouts, skeleton models)
+    are in metres -> mm."""
+    if type(env.unwrapped).__module__.startswith('muscle_sim_node.'):
         return 'mm', 1000.0
     return 'env units', 1.0
 

@@ -1,0 +1,140 @@
+# arm2d_6: a planar two-joint human arm (shoulder, elbow) with six muscles, the arm of
+# Katayama & Kawato (1993, Biol Cybern 69:353) and Li & Todorov (2004, "Iterative linear
+# quadratic regulator design for nonlinear biological movement systems", ICINCO 2004).
+#
+# Plane and gravity: as in those models, the arm moves in a HORIZONTAL plane, supported: here
+# the world x-z plane (x lateral, to the right; z forward; the shoulder at the origin), so
+# gravity (along y, out of the plane) does no work and is off. Joint angles: q_shoulder from the
+# lateral x axis towards z (forward, horizontal flexion), q_elbow the flexion of the forearm
+# relative to the upper arm (0 = straight); both joints turn about -y, so positive = flexion.
+#
+# Segments (Li & Todorov 2004; the same values appear in public implementations of their arm): upper arm
+# l1 = 0.30 m, m1 = 1.4 kg, centre of mass s1 = 0.11 m from the shoulder, I1 = 0.025 kg m^2;
+# forearm + hand l2 = 0.33 m, m2 = 1.0 kg, s2 = 0.16 m, I2 = 0.045 kg m^2. Their dynamics use
+# I1, I2 about the joints (M11 = I1 + I2 + m2 l1^2 + 2 m2 l1 s2 cos q2): the inertias below
+# are about the centres of mass, I - m s^2 (URDF convention): 0.025 - 1.4 * 0.11^2 = 0.00806
+# and 0.045 - 1.0 * 0.16^2 = 0.0194 kg m^2. Joint friction: the diagonal of their
+# B = [[0.05, 0.025], [0.025, 0.05]] N m s/rad (the off-diagonal coupling is not modelled).
+#
+# Muscles (Li & Todorov 2004), in this file's order: shoulder flexor, shoulder extensor, elbow
+# flexor, elbow extensor, bi-articular flexor, bi-articular extensor. Their moment arms are
+# constant: shoulder [2.0, -2.0, 0, 0, 1.5, -2.0] cm, elbow [0, 0, 2.0, -2.0, 2.0, -1.5] cm;
+# F_max = 31.8 N/cm^2 x PCSA [18, 14, 22, 12, 5, 10] cm^2 = [572, 445, 700, 382, 159, 318] N,
+# used here unchanged (moment arms and PCSA as recalled from the paper, not re-checked against
+# its text while writing this file). Here the moment arms come from the
+# paths' geometry (straight segments between attachment and via points), so they vary with
+# the angles, like real ones: 1.6-4.1 cm over the workspace (2.6-3.6 cm at its centre), down
+# to 0.3-1.1 cm at the joint limits, always of the published sign (test/test_skeleton_model.py
+# checks the sign over the whole joint range and the size in the workspace). Origins on the
+# world (thorax, scapula) lie 3 cm from the shoulder centre; insertions 2.6-4.1 cm from the
+# elbow; the bi-articular muscles run along the upper arm through via points near the shoulder
+# and near the elbow.
+# Muscle law: the project's linear (ArtiSynth LinearAxialMuscle) model, a spring whose zero-
+# force length l_0 and full-force length l_max bracket each path's length range over the
+# joint limits (l_0 = L_min - (L_max - L_min) / 4, l_max = L_max + (L_max - L_min) / 4, values
+# rounded to 0.1 mm), so tension rises with stretch everywhere: a held excitation pulls the
+# arm to an equilibrium posture (the one the static-optimisation baseline aims for).
+# Passive fraction 0.05. Muscle damping d_m = 200 N s/m: a linear stand-in for the
+# force-velocity relation of Li & Todorov's muscles (the project's laws have none); with
+# r ~ 2-3 cm it adds ~0.1-0.2 N m s/rad per muscle at the joints.
+#
+# Start posture (every episode, with zero velocity and zero excitation): 'rest', the posture
+# where the passive forces balance (computed at load: shoulder 0.512 rad, elbow 2.044 rad, the
+# hand 33 cm in front of the shoulder; a stable equilibrium, reached from anywhere in the
+# workspace), so a zero excitation leaves the arm still, as in the point-mass envs.
+# Targets: the hand at joint angles uniform in the workspace ranges below.
+#
+# Joint limits: shoulder [-0.5, 2.3] rad (30 deg of horizontal extension behind the frontal
+# plane to 132 deg of horizontal flexion), elbow [0, 2.6] rad (straight to 149 deg of
+# flexion), within the human ranges (horizontal abduction ~45 deg, adduction ~130-135 deg from
+# lateral; elbow flexion ~145-150 deg).
+name: arm2d_6
+description: planar 2-joint arm (Li & Todorov 2004), 6 muscles as paths, horizontal plane x-z
+plane: xz
+gravity: false
+bodies:
+  - name: upper_arm
+    mass: 1.4
+    center_of_mass: [0.11, 0.0, 0.0]
+    inertia: [0.0008, 0.00806, 0.00806]       # about the COM; ixx (along the bone) nominal
+    shape: {type: capsule, length: 0.30, radius: 0.04, axis: x}
+  - name: forearm
+    mass: 1.0
+    center_of_mass: [0.16, 0.0, 0.0]
+    inertia: [0.0005, 0.0194, 0.0194]
+    shape: {type: capsule, length: 0.33, radius: 0.03, axis: x}
+joints:
+  - name: shoulder
+    type: revolute
+    parent: world
+    child: upper_arm
+    origin: [0.0, 0.0, 0.0]
+    axis: [0.0, -1.0, 0.0]
+    limits: [-0.5, 2.3]
+    damping: 0.05
+  - name: elbow
+    type: revolute
+    parent: upper_arm
+    child: forearm
+    origin: [0.30, 0.0, 0.0]
+    axis: [0.0, -1.0, 0.0]
+    limits: [0.0, 2.6]
+    damping: 0.05
+muscle_defaults: {model: linear, passive_fraction: 0.05, damping: 200.0}
+muscles:
+  - name: shoulder_flexor          # pectoralis major / anterior deltoid
+    max_force: 572.0
+    rest_length: 0.0758
+    max_length: 0.1645
+    path:
+      - {body: world, position: [-0.02354, 0.0, 0.01866]}    # 3 cm at 2.47 rad
+      - {body: upper_arm, position: [0.12, 0.0, 0.0]}
+  - name: shoulder_extensor        # posterior deltoid
+    max_force: 445.0
+    rest_length: 0.0758
+    max_length: 0.1644
+    path:
+      - {body: world, position: [0.02354, 0.0, -0.01862]}    # 3 cm at -0.67 rad
+      - {body: upper_arm, position: [0.12, 0.0, 0.0]}
+  - name: elbow_flexor             # brachialis / brachioradialis
+    max_force: 700.0
+    rest_length: 0.0861
+    max_length: 0.1928
+    path:
+      - {body: upper_arm, position: [0.16, 0.0, 0.012]}
+      - {body: forearm, position: [0.035, 0.0, 0.012]}
+  - name: elbow_extensor           # triceps lateral / medial heads
+    max_force: 382.0
+    rest_length: 0.1026
+    max_length: 0.1784
+    path:
+      - {body: upper_arm, position: [0.16, 0.0, -0.015]}
+      - {body: forearm, position: [-0.025, 0.0, -0.008]}    # olecranon, behind the joint
+  - name: biarticular_flexor       # biceps brachii
+    max_force: 159.0
+    rest_length: 0.1977
+    max_length: 0.4053
+    path:
+      - {body: world, position: [-0.0265, 0.0, 0.0142]}      # 3 cm at 2.65 rad
+      - {body: upper_arm, position: [0.05, 0.0, 0.01]}
+      - {body: upper_arm, position: [0.24, 0.0, 0.012]}
+      - {body: forearm, position: [0.04, 0.0, 0.01]}
+  - name: biarticular_extensor     # triceps long head
+    max_force: 318.0
+    rest_length: 0.2198
+    max_length: 0.3839
+    path:
+      - {body: world, position: [0.0195, 0.0, -0.0229]}      # 3 cm at -0.87 rad
+      - {body: upper_arm, position: [0.05, 0.0, -0.01]}
+      - {body: upper_arm, position: [0.24, 0.0, -0.012]}
+      - {body: forearm, position: [-0.025, 0.0, -0.008]}
+end_effector: {name: hand, body: forearm, position: [0.33, 0.0, 0.0]}
+initial_posture: rest
+workspace:
+  joints: {shoulder: [0.2, 1.6], elbow: [0.4, 2.0]}
+control_period: 0.02
+substep: 0.005
+max_episode_steps: 200        # 4 s: the static-optimisation baseline settles within it (docs/SKELETON.md)
+success_threshold: 0.005
+success_reward: 5.0
+activation_dynamics: false
