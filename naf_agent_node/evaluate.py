@@ -4,9 +4,11 @@
         [--seed 10000] [--ood-episodes 50] [--out-dir DIR] [--threshold D]
         [--success-key KEY] [--distance-key KEY]
 
---env: a Gymnasium env id, a layout YAML path or a layout name (envutil.make_env). Prints a
-JSON summary on stdout: its ``metric`` is 'distance' (final-distance RMSE, mean, median, p95,
-success rate) for an env that reports info[--distance-key], else 'return'; the env's own
+--env: a Gymnasium env id, a layout YAML path or a layout name (envutil.make_env); a tracking
+env is made with the checkpoint's observation (envutil.make_agent_env). Prints a JSON summary
+on stdout: its ``metric`` is 'tracking' (the error at every step) for a tracking env,
+'distance' (final-distance RMSE, mean, median, p95, success rate) for an env that reports
+info[--distance-key], else 'return'; the env's own
 success rate (info[--success-key]) and the mean return either way; the out-of-domain gap. One
 line on stderr says the same for people. Bad arguments, env or checkpoint: one line on stderr,
 exit code 2.
@@ -50,7 +52,8 @@ def main(argv=None) -> int:
             raise CliError('--episodes must be >= 1')
         import torch
         from .agent import CheckpointError, NAFAgent
-        from .envutil import EnvError, distance_unit, env_dims, get_success_threshold, make_env
+        from .envutil import (EnvError, distance_unit, env_dims, get_success_threshold,
+                              is_tracking_env, make_agent_env)
         from .evaluation import agent_policy, evaluate_agent, out_of_domain_test, summary_line
         try:
             agent = NAFAgent.load(args.checkpoint)
@@ -58,7 +61,7 @@ def main(argv=None) -> int:
             raise CliError(str(e)) from None
         torch.set_num_threads(agent.config.num_threads)
         try:
-            env = make_env(args.env)
+            env = make_agent_env(args.env, agent.config)   # the checkpoint's observation
         except EnvError as e:
             raise CliError(str(e)) from None
         obs_dim, act_dim, _, _ = env_dims(env)
@@ -77,7 +80,9 @@ def main(argv=None) -> int:
     out = {'checkpoint': args.checkpoint, 'env': args.env, 'total_steps': agent.total_steps,
            'eval': summary}
     unit = distance_unit(env)
-    if args.ood_episodes:
+    if args.ood_episodes and is_tracking_env(env):
+        out['out_of_domain'] = {'skipped': 'a tracking env (the test sets reaching targets)'}
+    elif args.ood_episodes:
         out['out_of_domain'] = out_of_domain_test(env, agent_policy(agent), args.ood_episodes)
     if args.out_dir:
         d = pathlib.Path(args.out_dir)
@@ -85,7 +90,10 @@ def main(argv=None) -> int:
         (d / 'eval.json').write_text(json.dumps(out, indent=1))
         from .plots import error_histogram, trajectories
         from .envutil import anchors_of
-        if ev.final_distances:
+        if ev.path_errors:
+            error_histogram(np.concatenate(ev.path_errors), d / 'error_histogram.png', unit,
+                            None, args.env, what=('tracking error', 'steps'))
+        elif ev.final_distances:
             np.save(d / 'eval_distances.npy', np.asarray(ev.final_distances))
             error_histogram(ev.final_distances, d / 'error_histogram.png', unit, thr, args.env)
         if ev.trajectories:

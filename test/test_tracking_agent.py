@@ -134,3 +134,22 @@ def test_train_cli_picks_the_tracking_config_and_learns(tmp_path, capsys):
     before = evaluate_agent(untrained, env, episodes=6).summary()['rmse']
     assert result['eval']['rmse'] < 0.5 * before, (result['eval']['rmse'], before)
     env.close()
+
+
+def test_evaluate_cli_uses_the_checkpoints_observation(tmp_path, capsys):
+    from naf_agent_node.agent import NAFAgent
+    from naf_agent_node.evaluate import main
+    cfg = load_agent_config(TRACK_CONFIG_PATH, ['observation=[errors, velocity]',
+                                                'lookahead=1'])
+    env = make_agent_env('point2d_6_track', cfg)
+    assert env.observation_space.shape == (9,)
+    path = tmp_path / 'trk.pt'
+    NAFAgent.for_env(env, cfg, seed=2).save(path)
+    env.close()
+    rc = main(['--checkpoint', str(path), '--env', 'point2d_6_track', '--episodes', '2',
+               '--ood-episodes', '5', '--out-dir', str(tmp_path / 'ev')])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out['eval']['metric'] == 'tracking' and out['eval']['n'] == 2
+    assert 'skipped' in out['out_of_domain']
+    assert (tmp_path / 'ev' / 'error_histogram.png').exists()
