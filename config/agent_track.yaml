@@ -10,18 +10,23 @@ network:
   l_diag: softplus
   obs_normalize: true
 observation:
-  observation: [errors, velocity, activations]   # muscle_sim_node/tracking_obs.py
+  observation: [errors, point_mass, velocity, activations]   # muscle_sim_node/tracking_obs.py
   lookahead: 5
 learning:
   lr: 0.01
   lr_end: 0.0005
   lr_decay_steps: 200000
-  gamma: 0.99
+  gamma: 0.95               # a step's consequences last a few control periods, not an episode
   batch_size: 32
   warmup_steps: 200
   backward: cpp
-replay:                     # no hindsight: a tracking step's goal is a whole path, not a point
-  hindsight: false
+replay:
+  hindsight: true           # a tracking episode relabelled with the path P took as the reference
+                            # (TrackingEnv.relabel_path): each step's (observation along the
+                            # achieved path, excitation) is a pair for hindsight_bc
+  hindsight_bc: 1.0         # regress mu onto those pairs with this weight
+  hindsight_future: 0       # (reaching only: 'future' target points)
+  hindsight_model: 0.0      # (reaching only: f(a) -> a target point)
   buffer_capacity: 100000
   episode_buffer_capacity: 5000
 exploration:

@@ -229,6 +229,14 @@ class TrackingEnv(gym.Env):
     def observation(self) -> np.ndarray:
         return self._observe(self.task)
 
+    def relabel_path(self, infos) -> list:
+        """Hindsight for the agent (naf_agent_node.episode): the observations of an episode's
+        steps 0..K-1 with the path P took as the reference; infos: the reset's and each step's
+        info, in order (tracking_obs.TrackingObservation.along_path)."""
+        return self._observe.along_path([i['point_mass'] for i in infos],
+                                        [i['velocity'] for i in infos],
+                                        [i['activations'] for i in infos], self.task.period)
+
     def _info(self, r: TrackingStep) -> dict:
         return {'target': r.target, 'point_mass': r.point_mass, 'velocity': r.velocity,
                 'distance': r.distance, 'activations': r.activation, 'excitation': r.excitation,

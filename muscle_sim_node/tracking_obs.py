@@ -18,6 +18,10 @@ velocity      3           dP/dt (+-VELOCITY_BOX m/s)
 activations   N           the muscles' activations ([0, 1])
 ============  ==========  =====================================================================
 
+Hindsight (TrackingObservation.along_path): the observations of an episode's steps with the
+path the point mass took as the reference, r_j := P_j: from the state at step k, the
+excitation of step k led along there.
+
 The default is DEFAULT_COMPONENTS with LOOKAHEAD. ['target'] alone is the paper's observation:
 a reaching-style agent run feed-forward along the path.
 """
@@ -116,3 +120,11 @@ class TrackingObservation:
             else:
                 parts.append(np.asarray(activation, dtype=np.float64))
         return np.clip(np.concatenate(parts), self.low, self.high).astype(np.float32)
+
+    def along_path(self, positions, velocities, activations, period: float) -> list:
+        """Hindsight: the observations of steps 0..K-1 of an episode whose point mass was at
+        positions[k] (K + 1 of them, step 0 first) moving at velocities[k] with activations[k],
+        with that path as the targets (module doc)."""
+        path = np.asarray(positions, dtype=np.float64)
+        return [self.observe(path, k, period, path[k], velocities[k], activations[k])
+                for k in range(len(path) - 1)]

@@ -23,6 +23,12 @@ position the point mass reached (observe_relabelled) and the (position, action) 
 -> (obs, reward, terminal) is the stream's rule (the env's MuscleEnv.relabel, or the
 layout's task.hindsight_observation in the node).
 
+A tracking stream's goal is a path, not a point: its rule is relabel_path(states) -> the
+observations of steps 0..K-1 with the path the point mass took as the reference (the env's
+TrackingEnv.relabel_path; states: each report's `state`, steps 0..K). At the episode's end each
+step's (relabelled observation, action) becomes a pair of hindsight_bc: "from this state, this
+excitation leads along there".
+
 Phases: mode 'train' learns with exploration; after train_steps (if > 0) it evaluates
 eval_episodes episodes greedily (or finishes if 0), not counting the episode each stream
 was already playing under a curriculum threshold, nor a success farther than the layout's
@@ -59,6 +65,7 @@ class StepReport:
     truncated: bool = False
     distance: float = math.nan
     success: bool | None = None        # None: not known (NAFAgent.end_episode then skips it)
+    state: dict | None = None          # what the stream's relabel_path reads (tracking)
 
 
 @dataclass
@@ -89,6 +96,7 @@ class _Stream:
     index: int
     name: str
     relabel: Callable | None = None
+    relabel_path: Callable | None = None      # tracking streams (module doc)
     success_threshold: float | None = None   # the layout's own d_thres (evaluation)
     configured: bool = False
     episode: int = -1                  # episode being played, -1 before the first
@@ -103,6 +111,8 @@ class _Stream:
     skip_eval_episode: bool = False    # started under the curriculum threshold
     ended: StepReport | None = None    # the last report of the episode END announced
     future: FutureRelabeller | None = None
+    states: list | None = None         # relabel_path: the episode's states, steps 0..k
+    actions: list | None = None        # relabel_path: the actions of steps 0..k-1
     path: list | None = None           # evaluation: the point mass's positions this episode
     last_heard: float | None = None
     lost_since: float | None = None
@@ -151,10 +161,12 @@ class EpisodeDriver:
         return 'evaluate' if self.evaluating else self.mode
 
     def configure(self, stream: int, relabel: Callable | None = None,
-                  success_threshold: float | None = None):
-        """The stream's relabelling rule and its layout's own success threshold."""
+                  success_threshold: float | None = None, relabel_path: Callable | None = None):
+        """The stream's relabelling rule (a reaching stream's relabel, or a tracking stream's
+        relabel_path) and its layout's own success threshold."""
         s = self.streams[stream]
-        s.relabel, s.success_threshold, s.configured = relabel, success_threshold, True
+        s.relabel, s.relabel_path = relabel, relabel_path
+        s.success_threshold, s.configured = success_threshold, True
 
     # --- the phases of a report ---------------------------------------------------------
     def handle(self, stream: int, report: StepReport) -> Outcome:
@@ -198,6 +210,7 @@ class EpisodeDriver:
                 self.discard(stream, 'the simulator restarted' if restarted
                              else f'episode {r.episode} started before its end arrived')
             s.episode, s.total_reward, s.target, s.passive = r.episode, 0.0, r.target, False
+            s.states, s.actions = [r.state], []
         elif r.episode == s.episode and r.step < s.step:
             return NOTHING    # stale
         elif r.episode == s.episode and r.step == s.step + 1 and s.obs is not None:
@@ -293,6 +306,10 @@ class EpisodeDriver:
         agent.observe(s.obs, s.action, r.reward, r.target, bool(r.terminal), s.index)
         if not self.config.hindsight:
             return
+        if s.relabel_path is not None:
+            s.states.append(r.state)
+            s.actions.append(s.action)
+            return
         h_obs, h_r, h_terminal = s.relabel(r.point_mass, r.step)
         agent.observe_relabelled(h_obs, s.action, h_r, h_obs, h_terminal, s.index)
         agent.observe_achieved(h_obs, s.action, s.index)
@@ -303,6 +320,11 @@ class EpisodeDriver:
             s.future.add(s.action, s.point_mass, r.point_mass, r.step)
 
     def _future_copies(self, s: _Stream):
+        if s.relabel_path is not None:
+            for obs, action in zip(s.relabel_path(s.states), s.actions):
+                self.agent.observe_achieved(obs, action, s.index)
+            s.states, s.actions = None, None
+            return
         if s.future is None or not s.future.steps:
             return
         agent = self.agent

@@ -116,17 +116,20 @@ class Trainer:
         pipeline = cfg.pipeline
         begin, end, update, step = agent.update_begin, agent.update_end, agent.update, env.step
         hook = getattr(env.unwrapped, 'relabel', None) if cfg.hindsight else None
-        if cfg.hindsight and not callable(hook):
-            raise ConfigError('hindsight=true needs an env with a relabel(info) method '
-                              '(muscle_sim_node envs have one)')
+        path_hook = getattr(env.unwrapped, 'relabel_path', None) if cfg.hindsight else None
+        if cfg.hindsight and not (callable(hook) or callable(path_hook)):
+            raise ConfigError('hindsight=true needs an env with a relabel(info) or '
+                              'relabel_path(infos) method (muscle_sim_node envs have one)')
         self.driver = driver = EpisodeDriver(agent, mode='train', seed=self.seed)
-        if hook is not None:
+        if callable(path_hook):
+            driver.configure(0, relabel_path=path_hook)
+        elif hook is not None:
             def relabel(point_mass, step_index, goal=None, previous_point_mass=None):
                 return hook({'point_mass': point_mass, 'step': step_index}, goal,
                             previous_point_mass)
             driver.configure(0, relabel)
         episode, k = 0, 0     # the driver's episode and step numbers
-        driver.record(0, StepReport(episode, 0, obs, info.get('point_mass')))
+        driver.record(0, StepReport(episode, 0, obs, info.get('point_mass'), state=info))
         status = 'done'
         try:
             while agent.total_steps < total_steps:
@@ -137,7 +140,7 @@ class Trainer:
                 success = info.get('success')
                 report = StepReport(episode, k, obs2, info.get('point_mass'), r, term, trunc,
                                     float(info['distance']) if 'distance' in info else math.nan,
-                                    None if success is None else bool(success))
+                                    None if success is None else bool(success), info)
                 # the step, its hindsight copies and, at the episode's end, its 'future'
                 # copies (the episode buffer) and the next reset (the env) touch nothing the
                 # update reads: with the pipeline they run while it runs; end_episode (the
@@ -172,7 +175,8 @@ class Trainer:
                     self._apply_threshold()   # applies from the next step on
                     losses, qs, n_upd_ep = 0.0, 0.0, 0
                     episode, k = episode + 1, 0
-                    driver.record(0, StepReport(episode, 0, next_obs, next_info.get('point_mass')))
+                    driver.record(0, StepReport(episode, 0, next_obs, next_info.get('point_mass'),
+                                                state=next_info))
                     if next_ckpt is not None and agent.total_steps >= next_ckpt:
                         self.checkpoint(f'checkpoints/step_{agent.total_steps:08d}.pt')
                         next_ckpt = (agent.total_steps // self.ckpt_interval + 1) * self.ckpt_interval

@@ -125,7 +125,7 @@ def test_train_cli_picks_the_tracking_config_and_learns(tmp_path, capsys):
     result = json.loads((run / 'eval.json').read_text())
     cfg = load_agent_config(TRACK_CONFIG_PATH)
     stored = json.loads((run / 'config.json').read_text())['config']
-    assert stored['observation'] == cfg.observation and stored['hindsight'] is False
+    assert stored['observation'] == cfg.observation and stored['hindsight_bc'] > 0
     agent = NAFAgent.load(run / 'checkpoint_final.pt')
     assert agent.config.observation == cfg.observation
     assert result['eval']['metric'] == 'tracking'
@@ -153,3 +153,50 @@ def test_evaluate_cli_uses_the_checkpoints_observation(tmp_path, capsys):
     assert out['eval']['metric'] == 'tracking' and out['eval']['n'] == 2
     assert 'skipped' in out['out_of_domain']
     assert (tmp_path / 'ev' / 'error_histogram.png').exists()
+
+
+def test_hindsight_along_the_path_the_point_mass_took():
+    """relabel_path: at step k, P's own later positions are the targets: the 'errors' of
+    step k are P_{k+j} - P_k, the state is step k's."""
+    e = TrackingEnv('point2d_6', observation=['errors', 'velocity', 'activations'], lookahead=2)
+    obs, info = e.reset(seed=4)
+    infos = [info]
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        *_, info = e.step(rng.uniform(0, 0.6, 6))
+        infos.append(info)
+    out = e.relabel_path(infos)
+    assert len(out) == 12
+    P = np.array([i['point_mass'] for i in infos])
+    for k in (0, 5, 11):
+        ahead = P[np.minimum(k + np.arange(3), 12)] - P[k]
+        np.testing.assert_allclose(out[k][:9], np.clip(ahead.ravel(), -ERROR_BOX, ERROR_BOX),
+                                   atol=1e-6)
+        np.testing.assert_allclose(out[k][9:12], infos[k]['velocity'], atol=1e-6)
+        np.testing.assert_allclose(out[k][12:], infos[k]['activations'], atol=1e-6)
+    e.close()
+
+
+def test_the_driver_makes_one_pair_per_step_of_a_tracking_episode():
+    from naf_agent_node.agent import NAFAgent
+    from naf_agent_node.episode import END, EpisodeDriver, StepReport
+    cfg = load_agent_config(TRACK_CONFIG_PATH, ['warmup_steps=100000'])
+    e = make_agent_env('point2d_6_track', cfg)
+    agent = NAFAgent.for_env(e, cfg, seed=0)
+    seen = []
+    driver = EpisodeDriver(agent, mode='train')
+    driver.configure(0, relabel_path=lambda infos: seen.append(len(infos)) or
+                     e.unwrapped.relabel_path(infos))
+    obs, info = e.reset(seed=1, options={'trajectory': 'circle:radius=0.01,lap=0.3,ramp=0'})
+    k = 0
+    driver.record(0, StepReport(0, 0, obs, info['point_mass'], state=info))
+    while True:
+        obs, r, term, trunc, info = e.step(driver.act(0))
+        k += 1
+        if driver.record(0, StepReport(0, k, obs, info['point_mass'], r, term, trunc,
+                                       info['distance'], None, info)) == END:
+            break
+    assert agent.replay.back_pairs.size == 0 and agent.replay.stream(0).pairs.length == k
+    driver.end_episode(0)
+    assert seen == [k + 1] and agent.replay.back_pairs.size == k
+    e.close()
