@@ -53,9 +53,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from .muscles import LINEAR, MODELS, PARAM_DEFAULTS, MuscleParams, _frozen
+from .yamlfile import read_mapping
 
 LAYOUT_DIR_ENV = 'MUSCLE_NAF_LAYOUT_PATH'
 PAPER_ENVS = ('point2d_6', 'point2d_14', 'point2d_24', 'point3d_8')
@@ -195,19 +195,7 @@ def load_layout(name_or_path, **overrides) -> Layout:
         return name_or_path.with_overrides(**overrides) if overrides else name_or_path
     path = resolve_layout_path(name_or_path)
     source = str(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding='utf-8'))
-    except yaml.YAMLError as err:
-        mark = getattr(err, 'problem_mark', None)
-        at = f' at line {mark.line + 1}, column {mark.column + 1}' if mark is not None else ''
-        problem = getattr(err, 'problem', None) or type(err).__name__
-        raise LayoutError(source, '<yaml>', f'not valid YAML{at}: {problem}') from None
-    except UnicodeDecodeError as err:
-        raise LayoutError(source, '<file>', f'not UTF-8 text (byte {err.start})') from None
-    except OSError as err:
-        raise LayoutError(source, '<file>', f'cannot read: {err.strerror or err}') from None
-    if not isinstance(data, dict):
-        raise LayoutError(source, '<top>', 'a layout file must be a mapping')
+    data = read_mapping(path, LayoutError, 'layout')
     bad = set(overrides) - OVERRIDABLE
     if bad:
         raise LayoutError(source, sorted(bad)[0],
