@@ -213,12 +213,30 @@ def _closest_reachable_fn(env):
                                 dtype=np.float64)
 
 
+def _box_reach(direction, box) -> float:
+    """How far from the origin along `direction` the observation box (low, high of the first
+    three observation values) reaches (inf: no box)."""
+    if box is None:
+        return math.inf
+    lo, hi = box
+    t = math.inf
+    for d, a, b in zip(direction, lo, hi):
+        if d > 1e-12:
+            t = min(t, b / d)
+        elif d < -1e-12:
+            t = min(t, a / d)
+    return t
+
+
 def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple = (1.2, 2.0),
                        seed: int = 20_000, closest_reachable: Callable | None = None) -> dict:
     """The paper's unseen-scenario test: targets outside the reachable domain.
 
-    Targets are the env's own random targets pushed radially outward to ``scale`` x their
-    reach (``reset(options={'target': ...})``). The point mass should end where the domain is
+    Targets are pushed radially outward from the domain's edge to ``scale`` x its reach, and
+    no farther than the env's observation box (beyond it the env clips the observation: the
+    agent could not see the target; ``box_capped`` counts the targets the box brought nearer
+    than scale[1]); a direction in which the box leaves no room beyond 1.02 x the edge is
+    drawn again (``directions_redrawn``). The point mass should end where the domain is
     closest to the target: we report the gap |P_final - closest_reachable(T)| (and, for
     reference, |P_final - T| and |closest_reachable(T) - T|).
     """
@@ -227,9 +245,14 @@ def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple =
         return {'skipped': 'no closest_reachable() available (muscle_sim_node.domain)'}
     rng = np.random.default_rng(seed)
     u = env.unwrapped
+    space = getattr(env, 'observation_space', None)
+    box = None if space is None or not hasattr(space, 'low') or space.shape[0] < 3 else \
+        (np.asarray(space.low[:3], np.float64), np.asarray(space.high[:3], np.float64))
     gaps, dists, floor = [], [], []
+    capped = redrawn = 0
     dim = int(getattr(getattr(u, 'layout', None), 'dimension', 3) or 3)
-    for ep in range(episodes):
+    ep = 0
+    while ep < episodes:
         # a direction in the motion plane (2D: x-z) and a radius beyond the reachable edge
         if dim == 2:
             ang = rng.uniform(0, 2 * math.pi)
@@ -239,7 +262,15 @@ def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple =
             direction = v / np.linalg.norm(v)
         edge = cr(direction * 10.0)               # far away along this direction
         r_edge = float(np.linalg.norm(edge))
-        target = direction * r_edge * rng.uniform(*scale)
+        room = 0.999 * _box_reach(direction, box) / max(r_edge, 1e-12)
+        if room < 1.02:
+            redrawn += 1
+            if redrawn > 100 * episodes:
+                return {'skipped': 'the observation box leaves no room outside the domain'}
+            continue
+        lo, hi = min(scale[0], room), min(scale[1], room)
+        capped += hi < scale[1]
+        target = direction * r_edge * rng.uniform(lo, hi)
         try:
             obs, info = env.reset(seed=seed + ep, options={'target': target.tolist()})
         except TypeError:
@@ -256,9 +287,11 @@ def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple =
         gaps.append(float(np.linalg.norm(p - c)))
         dists.append(float(np.linalg.norm(p - target)))
         floor.append(float(np.linalg.norm(c - target)))
+        ep += 1
     g = np.asarray(gaps)
     return {'n': episodes, 'gap_rmse': float(np.sqrt(np.mean(g ** 2))),
             'gap_mean': float(g.mean()), 'gap_median': float(np.median(g)),
             'gap_p95': float(np.percentile(g, 95)),
             'distance_to_target_mean': float(np.mean(dists)),
-            'closest_reachable_to_target_mean': float(np.mean(floor))}
+            'closest_reachable_to_target_mean': float(np.mean(floor)),
+            'box_capped': int(capped), 'directions_redrawn': int(redrawn)}

@@ -126,3 +126,32 @@ def test_hindsight_needs_a_relabel_hook():
     with pytest.raises(ConfigError, match='relabel'):
         Trainer(agent, env, None, progress=False, checkpoint_interval=0).run(10)
     env.close()
+
+
+@pytest.mark.parametrize('env_id', ['point3d_8', 'point2d_6'])
+def test_out_of_domain_targets_are_outside_the_domain_and_inside_the_box(env_id):
+    """The unseen-scenario test runs on every paper env (3D included): each target lies
+    beyond the motion domain and inside the observation box, so the agent sees it unclipped."""
+    import gymnasium as gym
+    import muscle_sim_node.envs  # noqa: F401
+    from muscle_sim_node.domain import domain_for
+    from naf_agent_node.evaluation import out_of_domain_test
+    env = gym.make(env_id)
+    dom = domain_for(env.unwrapped.layout)
+    lo, hi = env.observation_space.low[:3], env.observation_space.high[:3]
+    targets = []
+    orig_reset = env.reset
+
+    def reset(**kw):
+        if kw.get('options'):
+            targets.append(np.asarray(kw['options']['target']))
+        return orig_reset(**kw)
+    env.reset = reset
+    res = out_of_domain_test(env, lambda obs: np.zeros(env.action_space.shape, np.float32),
+                             episodes=4)
+    assert res['n'] == 4 and 'skipped' not in res, res
+    for t in targets:
+        assert np.all(t >= lo - 1e-9) and np.all(t <= hi + 1e-9)
+        assert not dom.contains(t)
+    assert res['closest_reachable_to_target_mean'] > 0
+    env.close()
