@@ -26,7 +26,7 @@ from muscle_naf.bringup import BringupError, check_options
 _D = stack.StackOptions()
 ARGUMENTS = {  # launch argument: (default, description); `set` fills StackOptions.overrides
     'mode': (_D.mode, 'agent mode: train, evaluate or act'),
-    'env': (_D.env, 'environment id or sim params file'),
+    'env': (_D.env, 'environment id (<layout>_track: trajectory tracking) or sim params file'),
     'steps': (str(_D.steps), 'train: environment steps'),
     'train_steps': ('', 'alias of steps (wins when given)'),
     'eval_episodes': (str(_D.eval_episodes), 'evaluation episodes (after training)'),
@@ -36,7 +36,8 @@ ARGUMENTS = {  # launch argument: (default, description); `set` fills StackOptio
     'record_split': (_D.record_split, 'recorder bag split: episode, episodes or run'),
     'episodes_per_bag': (str(_D.episodes_per_bag), 'episodes per bag with record_split episodes'),
     'checkpoint': (_D.checkpoint, 'evaluate/act: checkpoint; train: resume'),
-    'agent_config': (_D.agent_config, 'agent YAML (default: the installed config/agent.yaml)'),
+    'agent_config': (_D.agent_config, 'agent YAML (default: the installed config/agent.yaml; '
+                     'config/agent_track.yaml for a tracking env)'),
     'set': ('', 'agent config overrides, whitespace-separated key=value items'),
     'run_dir': (_D.run_dir, 'run folder (default runs/<mode>_<env>_<time>)'),
 }

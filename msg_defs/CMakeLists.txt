@@ -5,6 +5,8 @@ find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 find_package(std_msgs REQUIRED)
 find_package(geometry_msgs REQUIRED)
+find_package(nav_msgs REQUIRED)
+find_package(action_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/MuscleExcitation.msg"
@@ -12,7 +14,8 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/EpisodeSummary.msg"
   "msg/MuscleLayout.msg"
   "srv/ResetEpisode.srv"
-  DEPENDENCIES std_msgs geometry_msgs
+  "action/TrackTrajectory.action"
+  DEPENDENCIES std_msgs geometry_msgs nav_msgs action_msgs
 )
 
 ament_export_dependencies(rosidl_default_runtime)

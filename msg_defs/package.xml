@@ -3,7 +3,7 @@
 <package format="3">
   <name>muscle_naf_msgs</name>
   <version>0.1.0</version>
-  <description>Messages and services of the muscle_naf stack: muscle excitations, step feedback, episode summaries, muscle layouts, episode reset.</description>
+  <description>Messages, services and the action of the muscle_naf stack: muscle excitations, step feedback, episode summaries, muscle layouts, episode reset, trajectory tracking.</description>
   <maintainer email="muscle-naf@example.com">muscle_naf developers</maintainer>
   <license>Apache-2.0</license>
 
@@ -12,6 +12,8 @@
 
   <depend>std_msgs</depend>
   <depend>geometry_msgs</depend>
+  <depend>nav_msgs</depend>
+  <depend>action_msgs</depend>
 
   <exec_depend>rosidl_default_runtime</exec_depend>
 

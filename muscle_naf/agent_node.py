@@ -8,7 +8,11 @@ Each simulator's layout is pinned: the first valid muscle_layout of a namespace 
 it; a different one later (a restarted simulator with another layout, another publisher) is
 refused and counted in `diagnostics`, so observation scaling and evaluation thresholds come
 from the pinned layout only. Excitations carry this node's controller id (the simulator obeys
-one controller at a time) and the d_thres it asks for."""
+one controller at a time) and the d_thres it asks for.
+
+Tracking simulators (MuscleLayout.tracking) are observed through
+muscle_naf.tracking_server.TrackingStream; with `serve` the node serves TrackTrajectory goals
+after its run (muscle_naf.tracking_server.TrackServer)."""
 from __future__ import annotations
 
 import csv
@@ -26,6 +30,8 @@ from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from std_msgs.msg import Header
 
+from muscle_naf.tracking_server import (TrackServer, finish_tracking_evaluation,
+                                       stream_observation)
 from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS, VIEW_QOS,
                                    ThrottledCounter, declare, from_point, on_parameter_change,
                                    run_node)
@@ -63,6 +69,10 @@ PARAMETERS = {  # name: (default, description, declare() options)
                                'recorders) to wait for, at most 10 s after start-up, before the '
                                'first answer: a recorder started with the stack then has the '
                                'first episode complete.', {'low': 0, 'high': 100}),
+    'serve': (False, 'After training and evaluation (evaluate mode: after the evaluation; at '
+              'once with eval_episodes 0), stay up and serve track_trajectory goals '
+              '(TrackTrajectory action, tracking simulators) until shutdown. Uses the '
+              'single_threaded executor.', {}),
     'progress_period': (5.0, 'Wall time (s) between progress log lines; 0 disables. Can be '
                         'set at run time.', {'low': 0.0, 'high': 3600.0, 'read_only': False}),
 }
@@ -98,6 +108,7 @@ class Link:
     last_episode: int = -1                  # the highest episode number taken from it
     obs_box: tuple | None = None            # (low, high) of the target observation
     last_sent: MuscleExcitation | None = None
+    tracking: object = None                 # a TrackingStream for a tracking simulator
 
 
 class NafAgentNode(Node):
@@ -110,6 +121,11 @@ class NafAgentNode(Node):
         self.run_dir, self.eval_episodes = pathlib.Path(p['run_dir']), p['eval_episodes']
         self.sim_timeout, self.executor_kind = p['simulator_timeout'], p['executor']
         self.excitation_subscribers = p['excitation_subscribers']
+        self.serve = p['serve']
+        if self.serve and self.executor_kind != 'single_threaded':
+            # Jazzy's EventsExecutor does not resume the action's coroutine (a goal's result
+            # never came in a probe); the classic executor does
+            self.executor_kind = 'single_threaded'
         self.config = load_agent_config(p['config'] or None, [o for o in p['overrides'] if o])
         self.run_dir.mkdir(parents=True, exist_ok=True)
         namespaces = [ns.strip('/') for ns in p['env_namespaces']]
@@ -128,6 +144,7 @@ class NafAgentNode(Node):
         self.refused = ThrottledCounter(self.get_logger(), self.get_clock())
         self.logged_threshold = None
         self.ended_from_copy = 0      # episodes closed from a step 0's copy of their end
+        self.eval_path_errors = []    # tracking: per evaluation episode, |P - r_k| per step
         self.links = []
         for i, ns in enumerate(namespaces):
             prefix = f'{ns}/' if ns else ''
@@ -158,8 +175,22 @@ class NafAgentNode(Node):
         if new_log:                     # a resumed run appends to its log, under one header
             self.episode_csv.writerow(EPISODE_COLUMNS)
             self.episode_log.flush()
+        self.server = TrackServer(self) if self.serve else None
         self.get_logger().info(f'{self.mode} mode, driving {len(self.links)} simulator(s): '
-                               f'{[ns or "/" for ns in namespaces]}; run dir {self.run_dir}')
+                               f'{[ns or "/" for ns in namespaces]}; run dir {self.run_dir}'
+                               + ('; serving track_trajectory goals after the run'
+                                  if self.serve else ''))
+
+    @property
+    def serving(self) -> bool:
+        """Serving TrackTrajectory goals: with `serve`, once the run is done (at once in
+        evaluate mode with eval_episodes 0)."""
+        return self.serve and (self.driver.finished or
+                               (self.mode == 'evaluate' and self.eval_episodes == 0))
+
+    @property
+    def finished(self) -> bool:
+        return self.driver.finished and not self.serve
 
     def set_agent(self, agent: NAFAgent):
         self.agent = self.driver.agent = agent
@@ -205,16 +236,34 @@ class NafAgentNode(Node):
             self.refused.add('refused_layout_muscles',
                              f'{where}: {n} muscles, the agent has {self.agent.act_dim}')
             return
+        tracking = stream_observation(where, msg, self.config if self.agent is None else
+                                      self.agent.config)   # None: a reaching simulator
+        obs_dim = 3 if tracking is None else tracking.observation.size
+        if self.agent is not None and self.agent.obs_dim != obs_dim:
+            self.refused.add('refused_layout_observation',
+                             f'{where}: {obs_dim} observation values, the agent has '
+                             f'{self.agent.obs_dim}')
+            return
         # the same observation box as the Gymnasium env (muscle_sim_node.layout), so a fresh
         # agent scales targets exactly as the in-process trainer does
         s.layout, s.digest, s.obs_box = msg, digest, observation_box(anchors, msg.dimension)
-        self.get_logger().info(f"{where}: pinned '{msg.env_name}' ({n} muscles, digest {digest})")
+        s.tracking = tracking
+        if tracking is not None:
+            s.obs_box = (tracking.observation.low, tracking.observation.high)
+        self.get_logger().info(f"{where}: pinned '{msg.env_name}' ({n} muscles, digest {digest}"
+                               + (', tracking' if tracking is not None else '') + ')')
         if self.agent is None:
             if self.mode != 'train':
                 raise ConfigError(f'mode {self.mode} needs the checkpoint parameter')
             low, high = s.obs_box
-            self.set_agent(NAFAgent(3, n, self.config, seed=self.seed, obs_low=low, obs_high=high))
-        self.driver.configure(s.index, self.relabel_rule(msg, s.obs_box), threshold)
+            self.set_agent(NAFAgent(obs_dim, n, self.config, seed=self.seed, obs_low=low,
+                                    obs_high=high))
+        if tracking is None:
+            self.driver.configure(s.index, self.relabel_rule(msg, s.obs_box), threshold)
+        elif self.config.hindsight:   # the episode relabelled with the path P took (the env's rule)
+            self.driver.configure(s.index, None, threshold, relabel_path=tracking.relabel_path)
+        else:
+            self.driver.configure(s.index, None, threshold)
         if self.logged_threshold is None:   # the curriculum starts from the first layout's d_thres
             self.logged_threshold = threshold
             self.agent.set_success_threshold(threshold)
@@ -244,6 +293,10 @@ class NafAgentNode(Node):
     def on_feedback(self, s: Link, fb: StepFeedback):
         if self.agent is None or s.layout is None or s.mismatched:
             return      # not heard: a mismatched simulator's partial episode times out
+        if self.serving:
+            if self.server is not None:
+                self.server.on_feedback(s, fb)
+            return
         stream = self.driver.streams[s.index]
         if fb.step == 0 and fb.episode <= s.last_episode and not s.layout_fresh and \
                 (fb.episode, fb.step) != (stream.episode, stream.step):
@@ -263,8 +316,10 @@ class NafAgentNode(Node):
         # taken from here on: what the restart check above compares with
         s.layout_fresh = False
         s.last_episode = fb.episode if fb.step == 0 else max(s.last_episode, fb.episode)
-        if fb.step == 0 and fb.ended_step > 0:
-            # the previous episode's last step, in case its own feedback was lost
+        if fb.step == 0 and fb.ended_step > 0 and s.tracking is None:
+            # the previous episode's last step, in case its own feedback was lost (not for
+            # tracking: the copy lacks what the last observation needs; the episode is
+            # discarded instead)
             ended = StepReport(fb.ended_episode, fb.ended_step, None,
                                from_point(fb.ended_point_mass), fb.ended_reward,
                                bool(fb.ended_terminal), bool(fb.ended_truncated),
@@ -273,29 +328,41 @@ class NafAgentNode(Node):
             if out is not None and out.kind == END:
                 self.ended_from_copy += 1
                 self.on_episode_end(s, out.end)
-        report = StepReport(fb.episode, fb.step, from_point(fb.target).astype(np.float32),
+        if s.tracking is None:
+            obs = from_point(fb.target).astype(np.float32)
+        else:
+            obs = s.tracking.observe(fb)
+        report = StepReport(fb.episode, fb.step, obs,
                             from_point(fb.point_mass), fb.reward, bool(fb.terminal),
                             bool(fb.truncated), float(fb.distance), bool(fb.terminal))
+        if s.tracking is not None:
+            report.state = s.tracking.state     # what relabel_path reads
+        counted = len(self.driver.eval_distances)
         out = self.driver.handle(s.index, report)
         if out.kind == RESEND:      # a republished feedback: our excitation was lost
             s.publisher.publish(s.last_sent)
         elif out.kind == END:
+            if s.tracking is not None and len(self.driver.eval_distances) > counted:
+                self.eval_path_errors.append(np.array(s.tracking.errors))
             self.on_episode_end(s, out.end)
         elif out.kind == ACT:
             if self.train_clock is None:
                 self.train_clock = (time.monotonic(), self.agent.total_steps)
-            msg = MuscleExcitation(episode=fb.episode, step=fb.step, excitation=out.action.tolist(),
-                                   controller=self.controller_id,
-                                   success_threshold=self.threshold_request(s))
-            msg.header.frame_id = FRAME_ID
-            msg.header.stamp = self.get_clock().now().to_msg()
-            s.publisher.publish(msg)
-            s.last_sent = msg
+            self.publish_excitation(s, fb, out.action)
             if self.driver.learning:
                 self.agent.update()  # overlaps with the simulator stepping on the action just sent
                 interval = self.config.checkpoint_interval
                 if interval and self.agent.total_steps - self.last_checkpoint_step >= interval:
                     self.save_checkpoint('latest')
+
+    def publish_excitation(self, s: Link, fb: StepFeedback, action):
+        msg = MuscleExcitation(episode=fb.episode, step=fb.step, excitation=action.tolist(),
+                               controller=self.controller_id,
+                               success_threshold=self.threshold_request(s))
+        msg.header.frame_id = FRAME_ID
+        msg.header.stamp = self.get_clock().now().to_msg()
+        s.publisher.publish(msg)
+        s.last_sent = msg
 
     def on_episode_end(self, s: Link, end):
         if end.learned and self.agent.success_threshold not in (None, self.logged_threshold):
@@ -336,6 +403,9 @@ class NafAgentNode(Node):
         self.get_logger().info(f'training done at {self.agent.total_steps} steps; saved {path}')
 
     def finish_evaluation(self):
+        if any(s.tracking is not None for s in self.links):
+            finish_tracking_evaluation(self)
+            return self.write_plots()
         stats = self.driver.evaluation_summary()
         (self.run_dir / 'evaluation.json').write_text(json.dumps(stats, indent=2))
         self.get_logger().info(
@@ -363,6 +433,10 @@ class NafAgentNode(Node):
                 ('trajectories', lambda path: plots.trajectories(
                     [p for _, p in self.driver.eval_paths],
                     [t for t, _ in self.driver.eval_paths], path, anchors, title=title))]
+        if first.tracking is not None:   # every step's error; no point targets to draw
+            jobs = [('error_histogram', lambda path: plots.error_histogram(
+                np.concatenate(self.eval_path_errors or [np.zeros(0)]), path, title=title,
+                what=('tracking error', 'steps')))]
         if self.mode == 'train':
             jobs.insert(0, ('learning_curve', lambda path: plots.learning_curve(
                 self.run_dir / 'episodes_train.csv', path, title=title)))
@@ -383,6 +457,7 @@ class NafAgentNode(Node):
 
     def publish_diagnostics(self):
         counts = {**self.refused.counts, 'episodes_ended_from_copy': self.ended_from_copy,
+                  **(self.server.counts if self.server is not None else {}),
                   **{f'faults_{k}': v for k, v in self.driver.faults.items()
                      if not isinstance(v, list)}}
         pinned = ', '.join(f"{s.namespace or '/'}: {s.layout.env_name}" for s in self.links
@@ -411,6 +486,8 @@ class NafAgentNode(Node):
     def log_progress(self):
         if self.agent is None:
             return self.get_logger().info('waiting for a simulator (muscle_layout)')
+        if self.serving:
+            return self.get_logger().info(self.server.progress_line())
         (t, n), self.progress_mark = self.progress_mark, (time.monotonic(), self.driver.steps_acted)
         rate = (self.progress_mark[1] - n) / max(self.progress_mark[0] - t, 1e-9)
         line = f'{self.driver.phase}: {self.agent.total_steps} training steps, {rate:.0f} steps/s'
@@ -430,7 +507,7 @@ class NafAgentNode(Node):
 
 
 def main():
-    run_node(NafAgentNode, 'naf_agent_node', lambda node: node.driver.finished,
+    run_node(NafAgentNode, 'naf_agent_node', lambda node: node.finished,
              (ConfigError, CheckpointError, ValueError, ParameterException))
 
 

@@ -56,7 +56,7 @@ def check_sim_source(env: str):
             raise BringupError(f'{params}: no such file (a layout or a sim params file)')
         return params, check_sim_params(pathlib.Path(params))
     try:
-        return '', load_layout(extra['env'])
+        return '', load_layout(stack.tracking_source(extra['env'])[1])
     except LayoutError as err:
         raise BringupError(str(err)) from None
     except (TypeError, ValueError) as err:
@@ -210,14 +210,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog='muscle_naf_bringup', description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('mode', choices=stack.MODES)
-    ap.add_argument('--env', default=DEFAULTS.env, help='environment id, layout YAML path or name, or a sim params file')
+    ap.add_argument('--env', default=DEFAULTS.env, help='environment id (<layout>_track: trajectory tracking), layout YAML path or name, or a sim params file')
     ap.add_argument('--steps', type=int, default=DEFAULTS.steps, help='train: environment steps')
     ap.add_argument('--eval-episodes', type=int, default=DEFAULTS.eval_episodes)
     ap.add_argument('--seed', type=int, default=DEFAULTS.seed)
     ap.add_argument('--num-sims', type=int, default=DEFAULTS.num_sims,
                     help='simulator nodes (namespaces env_0..env_k-1) feeding one agent')
     ap.add_argument('--checkpoint', default='', help='evaluate/act: checkpoint; train: resume')
-    ap.add_argument('--agent-config', default='', help='agent YAML (default config/agent.yaml)')
+    ap.add_argument('--agent-config', default='', help='agent YAML (default config/agent.yaml; config/agent_track.yaml for a tracking env)')
     ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                     help='agent config override (repeatable)')
     ap.add_argument('--run-dir', default='', help='run folder (default runs/<mode>_<env>_<time>)')
@@ -324,8 +324,14 @@ def main(argv=None) -> int:
     result = run_dir / 'evaluation.json'
     if result.is_file():
         stats = json.loads(result.read_text())
-        print(f"muscle_naf_bringup: evaluation over {stats['n']} episodes: "
-              f"RMSE {stats['rmse'] * 1000:.2f} mm, success rate {stats['success_rate'] * 100:.1f} %")
+        if stats.get('metric') == 'tracking':   # the error at every step of every episode
+            print(f"muscle_naf_bringup: evaluation over {stats['n']} tracking episodes "
+                  f"({stats['steps']} steps): RMSE {stats['rmse'] * 1000:.2f} mm, max "
+                  f"{stats['max'] * 1000:.2f} mm")
+        else:
+            print(f"muscle_naf_bringup: evaluation over {stats['n']} episodes: "
+                  f"RMSE {stats['rmse'] * 1000:.2f} mm, success rate "
+                  f"{stats['success_rate'] * 100:.1f} %")
     print(f'muscle_naf_bringup: run folder {run_dir}')
     return code
 

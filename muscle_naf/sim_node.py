@@ -8,6 +8,12 @@ excitation (zero-order hold). In both modes one command source at a time is obey
 simulation_interfaces is installed, its standard services pause, stop, step and reset the
 simulation (muscle_naf.sim_standard); all of the above is what it does while playing. See
 docs/ARCHITECTURE.md for the topics, docs/NODES.md for the command-source policy.
+
+Tracking (a tracking env id such as point2d_6_track, or task:=tracking): the node runs a
+tracking.TrackingTask instead: each episode follows a trajectory (a random one drawn from the
+node's seeded rng, or the one given to reset_episode), StepFeedback carries r_k, the velocity
+and the activations, and at step 0 the whole reference; in realtime mode target_command steers
+the target point by point.
 """
 from __future__ import annotations
 
@@ -18,7 +24,7 @@ import time
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import PointStamped, PoseStamped, Vector3
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
@@ -32,11 +38,13 @@ from muscle_naf.ros_common import (FRAME_ID, LATCHED_QOS, STREAM_QOS, VIEW_QOS,
                                    on_parameter_change, sigterm_as_keyboard_interrupt,
                                    to_point)
 from muscle_naf.sim_standard import SimulationStandard
+from muscle_naf.stack import TASKS, tracking_source
 from muscle_naf_msgs.msg import MuscleExcitation, MuscleLayout, StepFeedback
 from muscle_naf_msgs.srv import ResetEpisode
 from muscle_sim_node.layout import LayoutError, load_layout
 from muscle_sim_node.muscles import ExcitationError, validate_excitation
 from muscle_sim_node.task import MuscleTask
+from muscle_sim_node.trajectories import Trajectory, TrajectoryError, check_domain
 
 
 class MuscleSimNode(Node):
@@ -44,11 +52,16 @@ class MuscleSimNode(Node):
     def __init__(self):
         super().__init__('muscle_sim_node')
         env = declare(self, 'env', 'point2d_6',
-                      'Layout: an environment id (config/layouts/<id>.yaml) or a layout YAML path.')
+                      'Layout: an environment id (config/layouts/<id>.yaml; <layout>_track: '
+                      'tracking on that layout) or a layout YAML path.')
+        task_kind = declare(self, 'task', 'auto',
+                            'auto: tracking for a tracking env id (<layout>_track), else '
+                            'reaching; reaching; tracking (any layout).', choices=list(TASKS))
         seed = declare(self, 'seed', -1, 'Random seed of target sampling; -1 draws one.',
                        low=-1, high=2**31 - 1)
         period = declare(self, 'control_period', 0.0,
-                         'Simulated time per control step (s); 0 keeps the layout value.',
+                         'Simulated time per control step (s); 0 keeps the layout value '
+                         '(tracking: 0.01 s).',
                          low=0.0, high=10.0)
         max_steps = declare(self, 'max_episode_steps', 0,
                             'Control steps before an episode is truncated; 0 keeps the layout value.',
@@ -84,8 +97,9 @@ class MuscleSimNode(Node):
         on_parameter_change(self, {'visualization_period':
                                    lambda v: setattr(self, 'visualization_period', v)})
 
+        self.tracking, env = tracking_source(env, task_kind)
         overrides = {}
-        if period > 0:
+        if period > 0 and not self.tracking:
             overrides['control_period'] = period
         if max_steps > 0:
             overrides['max_episode_steps'] = max_steps
@@ -93,8 +107,15 @@ class MuscleSimNode(Node):
             overrides['success_threshold'] = threshold
         if reset_mode != 'layout':
             overrides['reset_point_mass'] = reset_mode == 'true'
-        self.layout = load_layout(env, **overrides)
-        self.task = MuscleTask(self.layout, seed=None if seed < 0 else seed)
+        self.rng = np.random.default_rng(None if seed < 0 else seed)
+        if self.tracking:
+            from muscle_sim_node.tracking import TRACK_PERIOD, TrackingTask
+            self.task = TrackingTask(load_layout(env, **overrides), seed=None if seed < 0 else seed,
+                                     control_period=period if period > 0 else TRACK_PERIOD)
+            self.layout = self.task.layout
+        else:
+            self.layout = load_layout(env, **overrides)
+            self.task = MuscleTask(self.layout, seed=None if seed < 0 else seed)
         # ResetEpisode targets outside the motion domain are accepted (the paper's
         # out-of-domain test), but not absurd ones: at most this far from the origin (m).
         self.max_target_radius = 10.0 * float(np.max(np.linalg.norm(self.layout.anchors, axis=1)))
@@ -115,6 +136,10 @@ class MuscleSimNode(Node):
         self.create_subscription(Float64MultiArray, 'excitation_array', self.on_excitation_array,
                                  STREAM_QOS)
         self.create_service(ResetEpisode, 'reset_episode', self.on_reset_episode)
+        self.commanded_target = None    # realtime tracking: the latest target_command point
+        if self.tracking:
+            self.create_subscription(PointStamped, 'target_command', self.on_target_command,
+                                     VIEW_QOS)
         self.pending_threshold = None
 
         self.last_feedback: StepFeedback | None = None
@@ -133,13 +158,20 @@ class MuscleSimNode(Node):
         self.create_timer(1.0, self.publish_diagnostics)
         self.start_episode(None)
         self.get_logger().info(
-            f"env '{self.layout.name}': {self.task.num_muscles} muscles, {self.mode} mode, "
+            f"env '{self.layout.name}'{' (tracking)' if self.tracking else ''}: "
+            f"{self.task.num_muscles} muscles, {self.mode} mode, "
             f'control period {self.layout.control_period} s, d_thres {self.layout.success_threshold} m')
 
     # --- episode flow -------------------------------------------------------------------
-    def start_episode(self, target, at_rest: bool | None = None, ended=None):
+    def start_episode(self, target, at_rest: bool | None = None, ended=None, trajectory=None):
         """at_rest None: the point mass returns to rest as reset_point_mass says. ended: the
-        last step of the episode that just ended, repeated in this episode's step 0."""
+        last step of the episode that just ended, repeated in this episode's step 0.
+        Tracking: follow `trajectory` (a Trajectory; None: a random one from the node's rng)."""
+        if self.tracking:
+            self.commanded_target = None
+            self.publish_result(self.task.reset(trajectory, self.rng), ended)
+            self.counts['episodes'] += 1
+            return
         if self.pending_threshold is not None:  # never change the rule mid-episode
             self.task.set_success_threshold(self.pending_threshold)
             self.pending_threshold = None
@@ -156,6 +188,8 @@ class MuscleSimNode(Node):
 
     def step_held(self):
         """One control step with the current excitation, whatever the simulation state."""
+        if self.commanded_target is not None:
+            self.steer(self.commanded_target)
         result = self.task.step(self.held_excitation)
         self.counts['steps'] += 1
         self.publish_result(result)
@@ -168,7 +202,13 @@ class MuscleSimNode(Node):
                            reward=float(r.reward), terminal=bool(r.terminal),
                            truncated=bool(r.truncated),
                            excitation=np.asarray(r.excitation, np.float32).tolist(),
-                           muscle_force=np.asarray(r.muscle_force, np.float32).tolist())
+                           muscle_force=np.asarray(r.muscle_force, np.float32).tolist(),
+                           activation=np.asarray(r.activation, np.float32).tolist())
+        v = getattr(r, 'velocity', None)
+        v = self.task.world.velocity if v is None else v
+        msg.velocity = Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+        if self.tracking and r.step == 0:
+            msg.reference = [to_point(x) for x in self.task.targets]
         if ended is not None:
             msg.ended_episode, msg.ended_step = ended.episode, ended.step
             msg.ended_point_mass = to_point(ended.point_mass)
@@ -244,10 +284,52 @@ class MuscleSimNode(Node):
         if not (math.isfinite(value) and 0.0 < value <= 1.0):
             self.bad_input.add('rejected_threshold', f'success_threshold {value} not in (0, 1] m')
             return
+        if self.tracking:   # no success threshold in tracking episodes
+            return
         self.pending_threshold = None if value == self.task.layout.success_threshold else value
+
+    def refuse_reset(self, response, problem: str, kind: str = 'rejected_reset_trajectory'):
+        self.bad_input.add(kind, f'reset_episode: {problem}')
+        response.success = False
+        response.message = problem
+        response.feedback = self.last_feedback or StepFeedback()
+        return response
+
+    def reset_trajectory(self, points) -> Trajectory:
+        """ResetEpisode.trajectory as a Trajectory on the control-period grid (r_0 at t = 0);
+        TrajectoryError (a ValueError) for one the task must not follow."""
+        x = np.array([from_point(q) for q in points], dtype=np.float64).reshape(-1, 3)
+        if len(x) < 2:
+            raise TrajectoryError('trajectory', f'needs at least 2 points, got {len(x)}')
+        if not np.all(np.isfinite(x)):
+            raise TrajectoryError('trajectory', 'has a non-finite coordinate')
+        traj = Trajectory(self.task.period * np.arange(len(x)), x, 'reset_episode trajectory')
+        check_domain(traj, self.task.domain)       # 2 mm tolerance, the plane y = 0 in 2D
+        return traj
 
     def on_reset_episode(self, request, response):
         target = None
+        if self.tracking:
+            if request.use_target:
+                return self.refuse_reset(response, 'use_target: this simulator tracks '
+                                         'trajectories (give trajectory instead)',
+                                         'rejected_reset_target')
+            trajectory = None
+            if request.trajectory:
+                try:
+                    trajectory = self.reset_trajectory(request.trajectory)
+                except ValueError as err:
+                    return self.refuse_reset(response, str(err))
+            self.start_episode(None, trajectory=trajectory)
+            response.success = True
+            response.message = (f'episode {self.task.episode} started: {self.task.num_steps} '
+                                f'steps of {self.task.period:g} s')
+            response.feedback = self.last_feedback
+            return response
+        if request.trajectory:
+            return self.refuse_reset(response, 'trajectory: this simulator runs reaching '
+                                     'episodes (start it with a tracking env, e.g. '
+                                     'point2d_6_track)')
         if request.use_target:
             problem = None
             if not is_finite_point(request.target):
@@ -284,6 +366,42 @@ class MuscleSimNode(Node):
     def realtime_tick(self):
         self.advance(self.held_excitation)
 
+    def on_target_command(self, msg: PointStamped):
+        """Realtime tracking: from the next control step on, the target is this point (and
+        stays it until the next command), the rest of the episode's trajectory is dropped and
+        the episode lasts while commands come."""
+        x = from_point(msg.point)
+        problem = None
+        if self.mode != 'realtime':
+            kind, problem = 'refused_target_command_lockstep', 'target_command is for realtime mode'
+        elif msg.header.frame_id != FRAME_ID:
+            kind, problem = 'rejected_target_command_frame', \
+                f"frame '{msg.header.frame_id}', expected '{FRAME_ID}'"
+        elif not np.all(np.isfinite(x)):
+            kind, problem = 'rejected_target_command_non_finite', 'a non-finite coordinate'
+        else:
+            if self.layout.dimension == 2:
+                x[1] = 0.0
+            try:
+                check_domain(Trajectory([0.0, 1.0], [x, x], 'target_command'), self.task.domain)
+            except ValueError as err:
+                kind, problem = 'rejected_target_command_domain', str(err)
+        if problem is not None:
+            self.bad_input.add(kind, f'target_command: {problem}')
+            return
+        self.commanded_target = x
+        self.counts['target_commands'] = self.counts.get('target_commands', 0) + 1
+
+    def steer(self, point):
+        """The tracking task's targets from r_{k+1} on become `point`, with at least two of
+        them left, so the episode never ends at the next step (TrackingTask truncates after its
+        last target); the array grows by doubling (no copy per tick)."""
+        k, targets = self.task.step_index, self.task.targets
+        if len(targets) < k + 3:
+            targets = np.vstack([targets, np.repeat(point[None], max(len(targets), 16), axis=0)])
+        targets[k + 1:] = point
+        self.task.targets = targets
+
     # --- outputs --------------------------------------------------------------------------
     def layout_message(self) -> MuscleLayout:
         lay = self.layout
@@ -296,6 +414,7 @@ class MuscleSimNode(Node):
                            success_reward=float(lay.success_reward), mass=float(lay.mass),
                            control_period=float(lay.control_period),
                            max_episode_steps=int(lay.max_episode_steps),
+                           tracking=bool(self.tracking),
                            domain_min=to_point(self.task.domain.bounds[0]),
                            domain_max=to_point(self.task.domain.bounds[1]))
         msg.header.frame_id = FRAME_ID

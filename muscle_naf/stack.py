@@ -100,8 +100,37 @@ def sim_source(env: str) -> tuple:
     return '', {'env': str(path.resolve()) if path.suffix == '.yaml' else env}
 
 
+TASKS = ('auto', 'reaching', 'tracking')
+TRACK_SUFFIX = '_track'    # muscle_sim_node.envs.TRACK_SUFFIX
+
+
+def tracking_source(env: str, task: str = 'auto') -> tuple:
+    """(tracking?, layout id or path) of the simulator's `env` and `task` parameters: task
+    'auto' makes a tracking env id (<paper layout>_track, the ids muscle_sim_node.envs
+    registers as tracking envs, without importing it: no PyBullet here) a tracking simulator on
+    its layout; 'tracking' runs tracking episodes on any layout; 'reaching' never. What
+    muscle_sim_node does, what the bringup checks and which agent config a run gets."""
+    if task == 'reaching':
+        return False, env
+    from muscle_sim_node.layout import PAPER_ENVS
+    base = env[:-len(TRACK_SUFFIX)] if env.endswith(TRACK_SUFFIX) else None
+    if base in PAPER_ENVS:
+        return True, base
+    return task == 'tracking', env
+
+
 def agent_config_path(opts: StackOptions) -> str:
-    return opts.agent_config or str(share_dir() / 'config' / 'agent.yaml')
+    """The agent config: the given one, else the one the env takes by default, as the
+    in-process trainer chooses (naf_agent_node.envutil.default_config_for): the installed
+    config/agent_track.yaml for a tracking env, config/agent.yaml for any other."""
+    if opts.agent_config:
+        return opts.agent_config
+    _, extra = sim_source(opts.env)
+    if 'env' in extra and tracking_source(extra['env'])[0]:   # not for a sim params file
+        from naf_agent_node.config import TRACK_CONFIG_PATH
+        installed = share_dir() / 'config' / TRACK_CONFIG_PATH.name
+        return str(installed if installed.is_file() else TRACK_CONFIG_PATH)
+    return str(share_dir() / 'config' / 'agent.yaml')
 
 
 def run_folder(opts: StackOptions, now: datetime.datetime | None = None) -> pathlib.Path:

@@ -103,6 +103,8 @@ class _Stream:
     step: int = -1                     # last step answered
     obs: np.ndarray | None = None      # None: no episode being played
     target: np.ndarray | None = None   # the episode's target (step 0's observation)
+    last_obs: np.ndarray | None = None  # the observation of the last report taken (a repeat
+                                        # of that report is recognised by it)
     point_mass: np.ndarray | None = None
     action: np.ndarray | None = None
     sent: tuple | None = None          # (episode, step) the cached action answers
@@ -197,8 +199,9 @@ class EpisodeDriver:
         if self.finished:
             return NOTHING
         if r.episode == s.episode and r.step == s.step and \
-                (s.target is None or np.array_equal(r.target, s.target)):
+                (s.last_obs is None or np.array_equal(r.target, s.last_obs)):
             return RESEND if s.sent == (r.episode, r.step) else NOTHING
+        s.last_obs = r.target
         ends = bool(r.terminal or r.truncated)
         if r.step == 0:
             # Any step 0 starts an episode: the next one, one after a reset, or episode 0

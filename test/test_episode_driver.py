@@ -146,6 +146,23 @@ def test_a_duplicate_report_resends_the_cached_action_and_learns_nothing():
     assert agent.calls == [] and agent.episodes == 1
 
 
+def test_a_duplicate_is_recognised_when_the_observation_changes_every_step():
+    """A tracking stream's observation changes at every step: a repeat of step k is
+    recognised by step k's own observation, not step 0's."""
+    driver, agent, _, _ = make(hindsight=False)
+
+    def moving(episode, step, end=False):
+        r = report(episode, step, end=end)
+        return dataclasses.replace(r, target=r.target + np.float32(0.01 * step))
+    assert driver.handle(0, moving(0, 0)).kind == ACT
+    first = driver.handle(0, moving(0, 1))
+    agent.clear()
+    again = driver.handle(0, moving(0, 1))
+    assert again.kind == RESEND and np.array_equal(again.action, first.action)
+    assert agent.calls == [] and agent.total_steps == 1
+    assert driver.handle(0, moving(0, 2)).kind == ACT and agent.total_steps == 2
+
+
 def test_a_stale_report_is_ignored():
     driver, agent, _, _ = make()
     play(driver, 0, 2, finish=False)  # steps 0..2, still running

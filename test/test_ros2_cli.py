@@ -118,7 +118,7 @@ def test_interface_show_works_for_every_interface_of_muscle_naf_msgs(env):
     from ament_index_python.packages import get_package_share_directory
     share = pathlib.Path(get_package_share_directory('muscle_naf_msgs'))
     on_disk = {f'muscle_naf_msgs/{p.parent.name}/{p.stem}'
-               for kind in ('msg', 'srv') for p in (share / kind).glob(f'*.{kind}')}
+               for kind in ('msg', 'srv', 'action') for p in (share / kind).glob(f'*.{kind}')}
     listed = set(ros2(env, 'interface', 'package', 'muscle_naf_msgs').stdout.split())
     assert listed == on_disk and any('/srv/' in n for n in listed), (listed, on_disk)
     for name in sorted(listed):
@@ -126,6 +126,8 @@ def test_interface_show_works_for_every_interface_of_muscle_naf_msgs(env):
         assert out.strip(), name
         if '/srv/' in name:
             assert '\n---\n' in out, out
+        if '/action/' in name:    # goal --- result --- feedback
+            assert out.count('\n---\n') == 2, out
 
 
 # --- ros2 run, node, param, topic, service against running nodes -----------------------------

@@ -21,8 +21,11 @@ float32 success_reward
 float32 mass
 # Control period: simulated time advanced per control step (s).
 float32 control_period
-# Maximum control steps per episode.
+# Maximum control steps per episode (reaching; a tracking episode lasts its trajectory).
 uint32 max_episode_steps
 # Axis-aligned bounds of the reachable motion domain in frame world (m).
 geometry_msgs/Point domain_min
 geometry_msgs/Point domain_max
+# True: the simulator runs tracking episodes (the target moves along a trajectory, given at
+# step 0 in StepFeedback.reference; reward -distance / 1 mm, never terminal); false: reaching.
+bool tracking
