@@ -101,7 +101,6 @@ def sim_source(env: str) -> tuple:
 
 
 TASKS = ('auto', 'reaching', 'tracking')
-TRACK_SUFFIX = '_track'    # muscle_sim_node.envs.TRACK_SUFFIX
 
 
 def tracking_source(env: str, task: str = 'auto') -> tuple:
@@ -112,17 +111,17 @@ def tracking_source(env: str, task: str = 'auto') -> tuple:
     muscle_sim_node does, what the bringup checks and which agent config a run gets."""
     if task == 'reaching':
         return False, env
-    from muscle_sim_node.layout import PAPER_ENVS
-    base = env[:-len(TRACK_SUFFIX)] if env.endswith(TRACK_SUFFIX) else None
-    if base in PAPER_ENVS:
+    from muscle_sim_node.layout import tracking_base
+    base = tracking_base(env)
+    if base is not None:
         return True, base
     return task == 'tracking', env
 
 
 def agent_config_path(opts: StackOptions) -> str:
-    """The agent config: the given one, else the one the env takes by default, as the
-    in-process trainer chooses (naf_agent_node.envutil.default_config_for): the installed
-    config/agent_track.yaml for a tracking env, config/agent.yaml for any other."""
+    """The agent config: the given one, else the one the env takes by default (the rule of
+    naf_agent_node.envutil.default_config_for, muscle_sim_node.layout.tracking_base): the
+    installed config/agent_track.yaml for a tracking env, config/agent.yaml for any other."""
     if opts.agent_config:
         return opts.agent_config
     _, extra = sim_source(opts.env)

@@ -34,8 +34,8 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec
 
-from .layout import PAPER_ENVS, Layout, LayoutError, load_layout, observation_box, \
-    resolve_layout_path
+from .layout import PAPER_ENVS, TRACK_SUFFIX, Layout, LayoutError, load_layout, \
+    observation_box, resolve_layout_path
 from .task import MuscleTask, hindsight_observation
 
 
@@ -139,7 +139,6 @@ def layout_spec(name_or_path: str) -> EnvSpec | None:
 
 
 TRACK_ENTRY_POINT = 'muscle_sim_node.tracking:TrackingEnv'
-TRACK_SUFFIX = '_track'
 
 
 def register_envs():

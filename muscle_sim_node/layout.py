@@ -59,6 +59,15 @@ from .yamlfile import read_mapping
 
 LAYOUT_DIR_ENV = 'MUSCLE_NAF_LAYOUT_PATH'
 PAPER_ENVS = ('point2d_6', 'point2d_14', 'point2d_24', 'point3d_8')
+#: The tracking env of a paper layout is '<layout>_track' (muscle_sim_node.envs registers them).
+TRACK_SUFFIX = '_track'
+
+
+def tracking_base(env_id: str) -> str | None:
+    """The paper layout of a tracking env id ('point2d_6_track' -> 'point2d_6'), else None: the
+    one rule for the env registry, the ROS stack and the config an env takes (no PyBullet)."""
+    base = env_id[:-len(TRACK_SUFFIX)] if env_id.endswith(TRACK_SUFFIX) else None
+    return base if base in PAPER_ENVS else None
 
 TOP_KEYS = {'name', 'description', 'dimension', 'anchors', 'muscle_names', 'muscle', 'muscles',
             'mass', 'point_damping', 'initial_position', 'reset_point_mass', 'control_period',

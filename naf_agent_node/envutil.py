@@ -66,13 +66,11 @@ def is_tracking_env(env) -> bool:
 
 def default_config_for(name: str):
     """The agent config an env takes when the user names none: config/agent_track.yaml for a
-    tracking env, None (config/agent.yaml) for any other."""
+    tracking env id (muscle_sim_node.layout.tracking_base), None (config/agent.yaml) for any
+    other."""
+    from muscle_sim_node.layout import tracking_base
     from .config import TRACK_CONFIG_PATH
-    env = make_env(name)
-    try:
-        return TRACK_CONFIG_PATH if is_tracking_env(env) else None
-    finally:
-        env.close()
+    return TRACK_CONFIG_PATH if tracking_base(name) is not None else None
 
 
 def make_agent_env(name: str, cfg, **kwargs):
