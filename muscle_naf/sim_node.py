@@ -44,7 +44,7 @@ from muscle_naf_msgs.srv import ResetEpisode
 from muscle_sim_node.layout import LayoutError, load_layout
 from muscle_sim_node.muscles import ExcitationError, validate_excitation
 from muscle_sim_node.task import MuscleTask
-from muscle_sim_node.trajectories import Trajectory, TrajectoryError, check_domain
+from muscle_sim_node.trajectories import Trajectory, check_domain
 
 
 class MuscleSimNode(Node):
@@ -189,7 +189,7 @@ class MuscleSimNode(Node):
     def step_held(self):
         """One control step with the current excitation, whatever the simulation state."""
         if self.commanded_target is not None:
-            self.steer(self.commanded_target)
+            self.task.steer(self.commanded_target)
         result = self.task.step(self.held_excitation)
         self.counts['steps'] += 1
         self.publish_result(result)
@@ -295,18 +295,6 @@ class MuscleSimNode(Node):
         response.feedback = self.last_feedback or StepFeedback()
         return response
 
-    def reset_trajectory(self, points) -> Trajectory:
-        """ResetEpisode.trajectory as a Trajectory on the control-period grid (r_0 at t = 0);
-        TrajectoryError (a ValueError) for one the task must not follow."""
-        x = np.array([from_point(q) for q in points], dtype=np.float64).reshape(-1, 3)
-        if len(x) < 2:
-            raise TrajectoryError('trajectory', f'needs at least 2 points, got {len(x)}')
-        if not np.all(np.isfinite(x)):
-            raise TrajectoryError('trajectory', 'has a non-finite coordinate')
-        traj = Trajectory(self.task.period * np.arange(len(x)), x, 'reset_episode trajectory')
-        check_domain(traj, self.task.domain)       # 2 mm tolerance, the plane y = 0 in 2D
-        return traj
-
     def on_reset_episode(self, request, response):
         target = None
         if self.tracking:
@@ -317,7 +305,8 @@ class MuscleSimNode(Node):
             trajectory = None
             if request.trajectory:
                 try:
-                    trajectory = self.reset_trajectory(request.trajectory)
+                    trajectory = self.task.trajectory_from_points(
+                        [from_point(q) for q in request.trajectory], 'reset_episode trajectory')
                 except ValueError as err:
                     return self.refuse_reset(response, str(err))
             self.start_episode(None, trajectory=trajectory)
@@ -392,15 +381,6 @@ class MuscleSimNode(Node):
         self.commanded_target = x
         self.counts['target_commands'] = self.counts.get('target_commands', 0) + 1
 
-    def steer(self, point):
-        """The tracking task's targets from r_{k+1} on become `point`, with at least two of
-        them left, so the episode never ends at the next step (TrackingTask truncates after its
-        last target); the array grows by doubling (no copy per tick)."""
-        k, targets = self.task.step_index, self.task.targets
-        if len(targets) < k + 3:
-            targets = np.vstack([targets, np.repeat(point[None], max(len(targets), 16), axis=0)])
-        targets[k + 1:] = point
-        self.task.targets = targets
 
     # --- outputs --------------------------------------------------------------------------
     def layout_message(self) -> MuscleLayout:

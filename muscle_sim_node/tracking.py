@@ -43,7 +43,7 @@ from .physics import MuscleWorld
 from .static_opt import StaticOptimizationController
 from .task import EpisodeDoneError, StepResult
 from .tracking_obs import DEFAULT_COMPONENTS, LOOKAHEAD, TrackingObservation, check_components
-from .trajectories import Trajectory, check_domain, parse_spec, random_smooth
+from .trajectories import Trajectory, TrajectoryError, check_domain, parse_spec, random_smooth
 
 #: Control period (s) of tracking episodes.
 TRACK_PERIOD = 0.01
@@ -166,6 +166,30 @@ class TrackingTask:
         self._episode += 1
         self._step, self._done = 0, False
         return self._result(0.0, sol.excitation)
+
+    def trajectory_from_points(self, points, name: str = 'trajectory') -> Trajectory:
+        """Points r_0, r_1, ... spaced at the control period (r_0 at t = 0) as a Trajectory this
+        task may follow; TrajectoryError (a ValueError) for fewer than 2 points, a non-finite
+        one, or one more than 2 mm outside the motion domain (off y = 0 in 2D)."""
+        x = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(x) < 2:
+            raise TrajectoryError(name, f'needs at least 2 points, got {len(x)}')
+        if not np.all(np.isfinite(x)):
+            raise TrajectoryError(name, 'has a non-finite coordinate')
+        traj = Trajectory(self.period * np.arange(len(x)), x, name)
+        check_domain(traj, self.domain)
+        return traj
+
+    def steer(self, point):
+        """From r_{k+1} on, every target is `point` (a live target stream), with at least two
+        targets left so that the episode does not end at the next step (it is truncated after
+        its last target); the array grows by doubling, not by a copy per call."""
+        k, targets = self._step, self.targets
+        if len(targets) < k + 3:
+            targets = np.vstack([targets, np.repeat(np.asarray(point, np.float64)[None],
+                                                    max(len(targets), 16), axis=0)])
+        targets[k + 1:] = point
+        self.targets = targets
 
     def step(self, excitation) -> TrackingStep:
         """Hold `excitation` (N values, clipped to [0, 1]) for one period; score P at r_{k+1}."""

@@ -249,3 +249,20 @@ def test_tracking_layout_options():
     lay = tracking_layout('point2d_6', 0.02, (0.015, 0.05), substep=0.005)
     assert lay.control_period == 0.02 and lay.substep == 0.005
     assert lay.activation_dynamics == (0.015, 0.05)
+
+
+def test_trajectory_from_points_and_steering(task):
+    rest = task.domain.rest
+    pts = [rest, rest + [0.001, 0, 0], rest + [0.002, 0, 0]]
+    traj = task.trajectory_from_points(pts)
+    np.testing.assert_allclose(traj.t, [0.0, task.period, 2 * task.period])
+    for bad, match in (([rest], 'at least 2'), ([rest, [np.nan, 0, 0]], 'non-finite'),
+                       ([rest, rest + [0.2, 0, 0]], 'outside')):
+        with pytest.raises(TrajectoryError, match=match):
+            task.trajectory_from_points(bad)
+    task.reset(traj)
+    goal = rest + np.array([0.003, 0.0, 0.001])
+    for _ in range(40):                  # a live target stream outlasts the given trajectory
+        task.steer(goal)
+        r = task.step(np.full(task.num_muscles, 0.2))
+        assert not r.truncated and np.array_equal(task.targets[task.step_index], goal)
