@@ -46,7 +46,7 @@ def test_spaces_reset_and_step(env):
     assert set(info) == INFO_KEYS and info['step'] == 0 and info['episode_index'] == 0
     assert obs[1] == 0.0 and env.observation_space.contains(obs)
     assert np.allclose(obs, env.unwrapped.task.target, atol=1e-6)
-    assert info['joint_angles'] == pytest.approx([0.5124, 2.0439], abs=1e-4)    # rest
+    assert info['joint_angles'] == pytest.approx([0.7136, 1.6967], abs=1e-4)    # rest
     obs2, r, term, trunc, info = env.step(env.action_space.sample())
     assert np.array_equal(obs, obs2) and r in (-1.0, 1.0) and not trunc
     assert info['step'] == 1 and info['episode_time'] == pytest.approx(0.02)
@@ -127,7 +127,7 @@ def test_static_optimisation_holds_the_hand_within_a_millimetre():
             sol = ctl.solve(target)
             assert sol.method == 'slsqp' and sol.residual < 1e-9
             assert np.allclose(sol.posture, q, atol=1e-9)            # IK
-            assert np.all(sol.excitation < 0.5)                       # well below 1
+            assert np.all(sol.excitation < 0.75)                      # below 1
             err = hold_error(world, ctl, target, seconds=12.0)
             assert err < 1e-3, (q, err)
     finally:
@@ -135,8 +135,9 @@ def test_static_optimisation_holds_the_hand_within_a_millimetre():
 
 
 def test_stability_margin_of_the_static_solution():
-    """Plain minimum effort (margin 0) leaves postures barely stable (the arm creeps to the
-    target for tens of seconds); the default margin asks for stiffness >= 1 N m/rad."""
+    """Plain minimum effort (margin 0) is stable on its own (constant moment arms: the
+    stiffness is the muscles' springs' only, positive) but soft (the arm creeps to the target
+    for over 10 s); the default margin asks for stiffness >= 2 N m/rad."""
     model = load_model('arm2d_6')
     plain = ArmStaticOptimization(model, stability_margin=0.0)
     stable = ArmStaticOptimization(model)
@@ -146,11 +147,11 @@ def test_stability_margin_of_the_static_solution():
         a0 = plain.solve_posture(q).excitation
         worst_plain = min(worst_plain, np.linalg.eigvalsh(plain.stiffness(q, a0))[0])
         a1 = stable.solve_posture(q).excitation
-        assert np.linalg.eigvalsh(stable.stiffness(q, a1))[0] >= 1.0 - 1e-6
+        assert np.linalg.eigvalsh(stable.stiffness(q, a1))[0] >= 2.0 - 1e-6
         g, b = stable.constraint(q)
         assert np.allclose(g @ a1, b, atol=1e-9) and np.allclose(g @ a0, b, atol=1e-9)
         assert a1 @ a1 >= a0 @ a0 - 1e-12          # stability costs effort
-    assert worst_plain < 0.5
+    assert 0.0 < worst_plain < 0.5
 
 
 def test_inverse_kinematics_and_its_errors():
@@ -173,7 +174,7 @@ def test_zero_excitation_leaves_the_arm_at_rest(env):
     env.reset(seed=0)
     for _ in range(50):
         _, r, _, _, info = env.step(np.zeros(6, np.float32))
-    assert info['joint_angles'] == pytest.approx([0.5124, 2.0439], abs=1e-4)
+    assert info['joint_angles'] == pytest.approx([0.7136, 1.6967], abs=1e-4)
     assert r == -1.0                   # no progress: the paper's rule (with MIN_DECREASE)
 
 

@@ -48,22 +48,36 @@ def test_arm2d_6_is_the_published_arm(arm):
     assert np.all(arm.limits[:, 0] < arm.limits[:, 1])
 
 
-def test_arm2d_6_moment_arms_have_the_published_signs_and_size(arm):
+#: Li & Todorov 2004's constant moment arms (m): rows shoulder, elbow; columns the muscles in
+#: file order (flexors +, extensors -)
+LI_TODOROV_MOMENT_ARMS = np.array([[2.0, -2.0, 0.0, 0.0, 1.5, -2.0],
+                                   [0.0, 0.0, 2.0, -2.0, 2.0, -1.5]]) * 0.01
+
+
+def test_arm2d_6_moment_arms_are_li_and_todorovs_constants(arm):
+    """Every path stays on its wrapping cylinders (radius = the published moment arm) over
+    the whole joint range, so the moment arms are the published constants there."""
     paths = PathSet(arm)
-    # signs (shoulder row, elbow row): flexors +, extensors -, mono-articular muscles 0 at
-    # the joint they do not cross (Li & Todorov 2004's moment-arm matrix)
-    sign = np.array([[1, -1, 0, 0, 1, -1], [0, 0, 1, -1, 1, -1]])
-    lim, ws = arm.limits, arm.workspace
+    lim = arm.limits
     for q1 in np.linspace(lim[0, 0], lim[0, 1], 15):
         for q2 in np.linspace(lim[1, 0], lim[1, 1], 15):
+            assert paths.contact([q1, q2]).all()
             r = paths.moment_arms([q1, q2]).T                  # (2 joints, 6 muscles)
-            assert np.all(np.abs(r[sign == 0]) < 1e-12)
-            assert np.all(r[sign != 0] * sign[sign != 0] > 1e-3)     # > 1 mm, right sign
-            assert np.all(np.abs(r) < 0.05)
-    for q1 in np.linspace(*ws[0], 7):
-        for q2 in np.linspace(*ws[1], 7):
-            r = np.abs(paths.moment_arms([q1, q2]).T)[sign != 0]
-            assert np.all((r > 0.012) & (r < 0.045))        # a few cm in the workspace
+            assert np.allclose(r, LI_TODOROV_MOMENT_ARMS, rtol=0.0, atol=1e-9)
+    radii = sorted(r for path in arm.paths for r in path.radii if r > 0)
+    assert radii == sorted([0.02, 0.02, 0.02, 0.02, 0.015, 0.02, 0.02, 0.015])
+
+
+def test_arm2d_6_muscle_lengths_bracket_the_linear_law(arm):
+    """l_0 and l_max bracket each path's length range over the joint limits by a quarter of
+    that range on each side (the header's rule, to 0.1 mm)."""
+    paths = PathSet(arm)
+    lim = arm.limits
+    grid = [np.array([a, b]) for a in np.linspace(*lim[0], 21) for b in np.linspace(*lim[1], 21)]
+    lengths = np.array([paths.lengths(q) for q in grid])
+    lo, hi = lengths.min(0), lengths.max(0)
+    assert np.allclose(arm.muscles.rest_length, lo - (hi - lo) / 4, atol=1.5e-4)
+    assert np.allclose(arm.muscles.max_length, hi + (hi - lo) / 4, atol=1.5e-4)
 
 
 # --- kinematics and paths ---------------------------------------------------------------------
@@ -180,6 +194,144 @@ def test_point_forces_do_the_virtual_work_of_the_moment_arms(arm):
             jac = world.kin.point_jacobian(fr, np.array([bidx]), np.array([x]))[0]
             tau += jac.T @ f
         assert np.allclose(tau, world.paths.joint_torques(q, world.muscle_forces()), atol=1e-9)
+    finally:
+        world.close()
+
+
+# --- wrapping cylinders -------------------------------------------------------------------------
+def wrap_model(side=1, law=None):
+    """Two links (a on a hinge at the origin, b on a hinge at a's tip, both about -y) and three
+    wrapped muscles: a world cylinder on the shoulder hinge (contact only for q_a < ~0.61
+    rad with side +1), a cylinder on a off its axis between points on world and b, and one on
+    b's hinge between a point on a and one on b."""
+    law = law or {'model': 'linear', 'rest_length': 0.05, 'max_length': 0.40,
+                  'max_force': 60.0, 'damping': 5.0}
+    seg = {'type': 'cylinder', 'length': 0.2, 'radius': 0.01, 'axis': 'x'}
+
+    def fixed(body, pos):
+        return {'body': body, 'position': pos}
+
+    def wrap(body, pos, radius, s):
+        return {'wrap': {'body': body, 'position': pos, 'radius': radius, 'side': s}}
+    return model_from_dict({
+        'plane': 'xz',
+        'bodies': [{'name': 'a', 'mass': 0.5, 'center_of_mass': [0.1, 0, 0], 'shape': seg},
+                   {'name': 'b', 'mass': 0.4, 'center_of_mass': [0.1, 0, 0], 'shape': seg}],
+        'joints': [{'name': 'ja', 'parent': 'world', 'child': 'a', 'axis': [0, -1, 0],
+                    'limits': [-1.5, 1.5]},
+                   {'name': 'jb', 'parent': 'a', 'child': 'b', 'origin': [0.2, 0, 0],
+                    'axis': [0, -1, 0], 'limits': [-2.0, 2.0]}],
+        'muscles': [
+            {'name': 'm0', 'path': [fixed('world', [-0.05, 0, 0]),
+                                    wrap('world', [0, 0, 0], 0.02, side),
+                                    fixed('a', [0.1, 0, 0])], **law},
+            {'name': 'm1', 'path': [fixed('world', [0.0, 0, 0.08]),
+                                    wrap('a', [0.12, 0, 0.015], 0.01, -1),
+                                    fixed('b', [0.15, 0, 0.0])], **law},
+            {'name': 'm2', 'path': [fixed('a', [0.05, 0, -0.01]),
+                                    wrap('b', [0.0, 0, 0.0], 0.015, -1),
+                                    fixed('b', [0.1, 0, -0.02])], **law}],
+        'end_effector': {'body': 'b', 'position': [0.2, 0, 0]},
+        'initial_posture': {'ja': 0.0, 'jb': 0.0}})
+
+
+def test_wrap_length_is_tangents_plus_arc_or_the_straight_segment():
+    paths = PathSet(wrap_model())
+    rho_p, rho_s, r = 0.05, 0.1, 0.02
+    tangents = math.sqrt(rho_p ** 2 - r ** 2) + math.sqrt(rho_s ** 2 - r ** 2)
+    alphas = math.acos(r / rho_p) + math.acos(r / rho_s)
+    for q in (-1.0, 0.0, 0.5):              # P at -90 deg, S at 90 deg - q: Delta = pi - q
+        assert paths.contact([q, 0.0])[0]
+        assert paths.lengths([q, 0.0])[0] == pytest.approx(
+            tangents + r * (math.pi - q - alphas), abs=1e-12)
+        assert paths.moment_arms([q, 0.0])[0, 0] == pytest.approx(0.02, abs=1e-12)  # side +1
+    for q in (0.7, 1.4):                     # the straight segment clears the circle
+        assert not paths.contact([q, 0.0])[0]
+        s = np.array([0.1 * math.cos(q), 0.0, 0.1 * math.sin(q)])
+        assert paths.lengths([q, 0.0])[0] == pytest.approx(np.linalg.norm(s - [-0.05, 0, 0]),
+                                                           abs=1e-12)
+        # the moment arm of a straight path: the hinge's distance from its line, > r
+        d = s - np.array([-0.05, 0, 0])
+        lever = abs(d[0] * 0.0 - d[2] * 0.05) / np.linalg.norm(d)
+        assert paths.moment_arms([q, 0.0])[0, 0] == pytest.approx(lever, abs=1e-12)
+        assert lever > 0.02
+    # the other side: Delta = pi + q, contact for q > -0.61 rad, moment arm -r
+    other = PathSet(wrap_model(side=-1))
+    assert other.contact([0.0, 0.0])[0] and not other.contact([-1.0, 0.0])[0]
+    assert other.moment_arms([0.5, 0.0])[0, 0] == pytest.approx(-0.02, abs=1e-12)
+
+
+def test_wrap_moment_arms_and_speed_match_finite_differences():
+    model = wrap_model()
+    paths = PathSet(model)
+    rng = np.random.default_rng(11)
+    seen = set()
+    for _ in range(40):
+        q = rng.uniform(model.limits[:, 0] + 0.05, model.limits[:, 1] - 0.05)
+        qd = rng.normal(size=2)
+        eps = 1e-6
+        fd = np.stack([(paths.lengths(q + eps * e) - paths.lengths(q - eps * e)) / (2 * eps)
+                       for e in np.eye(2)], 1)
+        length, speed, r, _, _ = paths.evaluate(q, qd)
+        assert np.allclose(-r, fd, atol=1e-8), q
+        assert np.allclose(speed, fd @ qd, atol=1e-8)
+        assert np.allclose(paths.velocity_state(q, qd)[1], speed, atol=1e-12)
+        seen.update((k, bool(c)) for k, c in enumerate(paths.contact(q)))
+    assert seen == {(k, c) for k in range(3) for c in (True, False)}   # both states tested
+
+
+def test_wrapped_forces_do_the_virtual_work_of_minus_t_dl_dq():
+    """The forces applied at the wrapped paths' points (tangent points on the cylinder's body
+    included) have the generalised force -T dL/dq (finite differences of the lengths), and
+    PyBullet's response to the world's joint torques is M^-1 of it."""
+    model = wrap_model()
+    world = SkeletonWorld(model)
+    try:
+        for q in ([0.3, 0.8], [1.0, -1.2], [-0.8, 1.6], [0.9, 0.2]):
+            q = np.array(q)
+            world.reset_state(q)
+            world.set_excitation([0.6, 0.3, 0.9])
+            tension = world.muscle_forces()
+            eps = 1e-6
+            fd = np.stack([(world.paths.lengths(q + eps * e) -
+                            world.paths.lengths(q - eps * e)) / (2 * eps) for e in np.eye(2)], 1)
+            fr = world.kin.frames(q)
+            tau = np.zeros(2)
+            for (link, f, x), bidx in zip(world.applied_forces(), world.paths.force_body):
+                jac = world.kin.point_jacobian(fr, np.array([bidx]), np.array([x]))[0]
+                tau += jac.T @ f
+            assert np.allclose(tau, -tension @ fd, atol=1e-7)
+            mass = np.array(p.calculateMassMatrix(world.body, list(q),
+                                                  physicsClientId=world.client))
+            world.advance(1)
+            qd = world.joint_state()[1]
+            assert np.allclose(qd, world.substep * np.linalg.solve(mass, tau), rtol=1e-6,
+                               atol=1e-9)
+    finally:
+        world.close()
+
+
+def test_pybullet_follows_the_muscle_torques_while_moving(arm):
+    """Over consecutive substeps of a moving arm, PyBullet's acceleration is M^-1 (r^T T - c)
+    (c: Coriolis, from its inverse dynamics). (applyExternalForce at world points would not
+    do: Bullet takes the lever arms from the link poses of the step before, and that lag fed
+    energy into the oscillations; world.py applies the joint torques instead.)"""
+    world = SkeletonWorld(arm)
+    try:
+        world.set_excitation(np.full(6, 0.4))
+        world.reset_state([0.8, 1.8], [1.0, -2.0])
+        for _ in range(4):
+            q0, qd0 = world.joint_state()
+            tau = world.paths.joint_torques(q0, world.muscle_forces())
+            tau = tau - np.array([j.damping for j in arm.joints]) * qd0
+            mass = np.array(p.calculateMassMatrix(world.body, list(q0),
+                                                  physicsClientId=world.client))
+            c = np.array(p.calculateInverseDynamics(world.body, list(q0), list(qd0), [0.0, 0.0],
+                                                    physicsClientId=world.client))
+            world.advance(1)
+            qd1 = world.joint_state()[1]
+            assert np.allclose((qd1 - qd0) / world.substep, np.linalg.solve(mass, tau - c),
+                               rtol=1e-3, atol=1e-3)
     finally:
         world.close()
 
@@ -331,13 +483,48 @@ def _set(path, value):
     return edit
 
 
+def _path(muscle, edit):
+    def apply(d):
+        d['muscles'][muscle]['path'] = edit(d['muscles'][muscle]['path'])
+    return apply
+
+
+WRAP0 = ['muscles', 0, 'path', 1, 'wrap']        # shoulder_flexor: origin, wrap, insertion
+
 BAD = [
-    ('unknown body in a path', _set(['muscles', 3, 'path', 1, 'body'], 'forearm2'),
-     'muscles[3].path[1].body', "unknown body 'forearm2'"),
+    ('unknown body in a path', _set(['muscles', 3, 'path', 2, 'body'], 'forearm2'),
+     'muscles[3].path[2].body', "unknown body 'forearm2'"),
     ('via point on a missing body', _set(['muscles', 4, 'path', 2, 'body'], 'scapula'),
      'muscles[4].path[2].body', "unknown body 'scapula'"),
-    ('zero-length segment', _set(['muscles', 4, 'path', 2, 'position'], [0.05, 0.0, 0.01]),
-     'muscles[4].path[2]', 'zero-length segment'),
+    ('zero-length segment', _path(4, lambda p: p[:3] + [copy.deepcopy(p[2])] + p[3:]),
+     'muscles[4].path[3]', 'zero-length segment'),
+    ('wrap on an unknown body', _set(WRAP0 + ['body'], 'humerus'), 'muscles[0].path[1].wrap.body',
+     "unknown body 'humerus'"),
+    ('zero wrap radius', _set(WRAP0 + ['radius'], 0.0), 'muscles[0].path[1].wrap.radius',
+     'must be > 0'),
+    ('negative wrap radius', _set(WRAP0 + ['radius'], -0.02), 'muscles[0].path[1].wrap.radius',
+     'must be > 0'),
+    ('missing wrap radius', _set(WRAP0 + ['radius'], KeyError), 'muscles[0].path[1].wrap.radius',
+     'missing'),
+    ('bad wrap side', _set(WRAP0 + ['side'], 2), 'muscles[0].path[1].wrap.side',
+     'expected +1 or -1'),
+    ('named wrap side', _set(WRAP0 + ['side'], 'positive'), 'muscles[0].path[1].wrap.side',
+     'expected +1 or -1'),
+    ('boolean wrap side', _set(WRAP0 + ['side'], True), 'muscles[0].path[1].wrap.side',
+     'expected +1 or -1'),
+    ('unknown wrap key', _set(WRAP0 + ['axis'], [0, 1, 0]), 'muscles[0].path[1].wrap.axis',
+     'unknown key'),
+    ('wrap with point keys', _set(['muscles', 0, 'path', 1, 'body'], 'world'),
+     'muscles[0].path[1].body', 'unknown key'),
+    ('wrap centre out of plane', _set(WRAP0 + ['position'], [0.0, 0.01, 0.0]),
+     'muscles[0].path[1].wrap.position[1]', 'planar'),
+    ('wrap first', _path(0, lambda p: p[1:]), 'muscles[0].path[0].wrap', 'first or last'),
+    ('wrap last', _path(0, lambda p: p[:2]), 'muscles[0].path[1].wrap', 'first or last'),
+    ('two wraps in a row', _path(0, lambda p: p[:2] + [copy.deepcopy(p[1])] + p[2:]),
+     'muscles[0].path[2].wrap', 'two wraps in a row'),
+    ('wrap in a 3D model', _set(['plane'], None), 'muscles[0].path[1].wrap', 'planar model'),
+    ('point inside a wrap cylinder', _set(WRAP0 + ['radius'], 0.05),
+     'muscles[0].path[1].wrap.radius', 'path[0] lies inside the cylinder'),
     ('inverted limits', _set(['joints', 1, 'limits'], [2.6, 0.0]),
      'joints[1].limits', 'lower must be < upper'),
     ('non-positive mass', _set(['bodies', 0, 'mass'], 0.0), 'bodies[0].mass', 'must be > 0'),
@@ -358,15 +545,15 @@ BAD = [
     ('zero axis', _set(['joints', 0, 'axis'], [0, 0, 0]), 'joints[0].axis', 'zero'),
     ('l_max <= l_0', _set(['muscles', 1, 'max_length'], 0.01), 'muscles[1].max_length',
      'l_max must be > l_0'),
-    ('one-body path', _set(['muscles', 2, 'path', 0, 'body'], 'forearm'), 'muscles[2].path',
+    ('one-body path', _set(['muscles', 0, 'path', 2, 'body'], 'world'), 'muscles[0].path',
      'crosses no joint'),
     ('substep', _set(['substep'], 0.003), 'substep', 'does not divide'),
     ('workspace outside limits', _set(['workspace', 'joints', 'elbow'], [-0.5, 1.0]),
      'workspace.joints.elbow', 'joint limits'),
     ('second parent joint', _set(['joints', 1, 'child'], 'upper_arm'), 'joints[1].child',
      'already has a parent joint'),
-    ('out-of-plane point', _set(['muscles', 0, 'path', 1, 'position'], [0.1, 0.02, 0.0]),
-     'muscles[0].path[1].position[1]', 'planar'),
+    ('out-of-plane point', _set(['muscles', 0, 'path', 2, 'position'], [0.1, 0.02, 0.0]),
+     'muscles[0].path[2].position[1]', 'planar'),
     ('out-of-plane hand', _set(['end_effector', 'position'], [0.33, 0.01, 0.0]),
      'end_effector.position[1]', 'planar'),
     ('out-of-plane joint', _set(['joints', 1, 'axis'], [0, 0, 1]), 'joints[1].axis', 'planar'),

@@ -21,26 +21,32 @@
 # constant: shoulder [2.0, -2.0, 0, 0, 1.5, -2.0] cm, elbow [0, 0, 2.0, -2.0, 2.0, -1.5] cm;
 # F_max = 31.8 N/cm^2 x PCSA [18, 14, 22, 12, 5, 10] cm^2 = [572, 445, 700, 382, 159, 318] N,
 # used here unchanged (moment arms and PCSA as recalled from the paper, not re-checked against
-# its text while writing this file). Here the moment arms come from the
-# paths' geometry (straight segments between attachment and via points), so they vary with
-# the angles, like real ones: 1.6-4.1 cm over the workspace (2.6-3.6 cm at its centre), down
-# to 0.3-1.1 cm at the joint limits, always of the published sign (test/test_skeleton_model.py
-# checks the sign over the whole joint range and the size in the workspace). Origins on the
-# world (thorax, scapula) lie 3 cm from the shoulder centre; insertions 2.6-4.1 cm from the
-# elbow; the bi-articular muscles run along the upper arm through via points near the shoulder
-# and near the elbow.
+# its text while writing this file). Each muscle wraps over the joint(s) it crosses: a
+# wrapping cylinder centred on the joint (shoulder: on the world; elbow: on the upper arm)
+# whose radius is the published moment arm, flexors going round it with side +1, extensors
+# with side -1 (paths.py: with these joints about -y, side +1 gives r = +radius). The
+# attachments sit where every path stays on its cylinders over the whole joint range (a
+# pulley model, not anatomical origins: the world origins lie 3 cm from the shoulder centre,
+# behind or medial to it, the humeral ones on the shaft, the forearm insertions 3-3.5 cm from the
+# elbow centre; the bi-articular muscles pass a via point at mid-humerus), so the moment arms
+# are exactly the published constants everywhere inside the limits (test/test_skeleton_
+# model.py checks it on a grid); each path keeps >= 0.1 rad of contact where it is shortest.
 # Muscle law: the project's linear (ArtiSynth LinearAxialMuscle) model, a spring whose zero-
 # force length l_0 and full-force length l_max bracket each path's length range over the
 # joint limits (l_0 = L_min - (L_max - L_min) / 4, l_max = L_max + (L_max - L_min) / 4, values
 # rounded to 0.1 mm), so tension rises with stretch everywhere: a held excitation pulls the
-# arm to an equilibrium posture (the one the static-optimisation baseline aims for).
-# Passive fraction 0.05. Muscle damping d_m = 200 N s/m: a linear stand-in for the
+# arm to an equilibrium posture (the one the static-optimisation baseline aims for), stable
+# (joint stiffness sum_i k_i r_i r_i^T, positive: constant moment arms add no geometric term).
+# Passive fraction 0.05. Muscle damping d_m = 600 N s/m: a linear stand-in for the
 # force-velocity relation of Li & Todorov's muscles (the project's laws have none); with
-# r ~ 2-3 cm it adds ~0.1-0.2 N m s/rad per muscle at the joints.
+# r = 1.5-2 cm it adds 0.14-0.24 N m s/rad per muscle, 0.855 N m s/rad at each joint (plus
+# the 0.05 of joint damping). Chosen from 200-1200 N s/m for the fastest settling
+# of held random excitations (docs/SKELETON.md): less leaves them oscillating, more makes
+# the weakly excited ones creep.
 #
 # Start posture (every episode, with zero velocity and zero excitation): 'rest', the posture
-# where the passive forces balance (computed at load: shoulder 0.512 rad, elbow 2.044 rad, the
-# hand 33 cm in front of the shoulder; a stable equilibrium, reached from anywhere in the
+# where the passive forces balance (computed at load: shoulder 0.714 rad, elbow 1.697 rad, the
+# hand 42 cm in front of the shoulder; a stable equilibrium, reached from anywhere in the
 # workspace), so a zero excitation leaves the arm still, as in the point-mass envs.
 # Targets: the hand at joint angles uniform in the workspace ranges below.
 #
@@ -49,7 +55,7 @@
 # flexion), within the human ranges (horizontal abduction ~45 deg, adduction ~130-135 deg from
 # lateral; elbow flexion ~145-150 deg).
 name: arm2d_6
-description: planar 2-joint arm (Li & Todorov 2004), 6 muscles as paths, horizontal plane x-z
+description: planar 2-joint arm (Li & Todorov 2004), 6 muscles wrapping the joints, plane x-z
 plane: xz
 gravity: false
 bodies:
@@ -80,54 +86,60 @@ joints:
     axis: [0.0, -1.0, 0.0]
     limits: [0.0, 2.6]
     damping: 0.05
-muscle_defaults: {model: linear, passive_fraction: 0.05, damping: 200.0}
+muscle_defaults: {model: linear, passive_fraction: 0.05, damping: 600.0}
 muscles:
   - name: shoulder_flexor          # pectoralis major / anterior deltoid
     max_force: 572.0
-    rest_length: 0.0758
-    max_length: 0.1645
+    rest_length: 0.1287
+    max_length: 0.2127
     path:
-      - {body: world, position: [-0.02354, 0.0, 0.01866]}    # 3 cm at 2.47 rad
+      - {body: world, position: [-0.0020, 0.0, -0.0299]}
+      - {wrap: {body: world, position: [0.0, 0.0, 0.0], radius: 0.020, side: 1}}
       - {body: upper_arm, position: [0.12, 0.0, 0.0]}
   - name: shoulder_extensor        # posterior deltoid
     max_force: 445.0
-    rest_length: 0.0758
-    max_length: 0.1644
+    rest_length: 0.1287
+    max_length: 0.2127
     path:
-      - {body: world, position: [0.02354, 0.0, -0.01862]}    # 3 cm at -0.67 rad
+      - {body: world, position: [-0.0287, 0.0, -0.0088]}
+      - {wrap: {body: world, position: [0.0, 0.0, 0.0], radius: 0.020, side: -1}}
       - {body: upper_arm, position: [0.12, 0.0, 0.0]}
   - name: elbow_flexor             # brachialis / brachioradialis
     max_force: 700.0
-    rest_length: 0.0861
-    max_length: 0.1928
+    rest_length: 0.1568
+    max_length: 0.2348
     path:
       - {body: upper_arm, position: [0.16, 0.0, 0.012]}
-      - {body: forearm, position: [0.035, 0.0, 0.012]}
+      - {wrap: {body: upper_arm, position: [0.30, 0.0, 0.0], radius: 0.020, side: 1}}
+      - {body: forearm, position: [-0.0157, 0.0, -0.0313]}
   - name: elbow_extensor           # triceps lateral / medial heads
     max_force: 382.0
-    rest_length: 0.1026
-    max_length: 0.1784
+    rest_length: 0.1507
+    max_length: 0.2287
     path:
       - {body: upper_arm, position: [0.16, 0.0, -0.015]}
-      - {body: forearm, position: [-0.025, 0.0, -0.008]}    # olecranon, behind the joint
+      - {wrap: {body: upper_arm, position: [0.30, 0.0, 0.0], radius: 0.020, side: -1}}
+      - {body: forearm, position: [0.0236, 0.0, -0.0185]}
   - name: biarticular_flexor       # biceps brachii
     max_force: 159.0
-    rest_length: 0.1977
-    max_length: 0.4053
+    rest_length: 0.3336
+    max_length: 0.4746
     path:
-      - {body: world, position: [-0.0265, 0.0, 0.0142]}      # 3 cm at 2.65 rad
-      - {body: upper_arm, position: [0.05, 0.0, 0.01]}
-      - {body: upper_arm, position: [0.24, 0.0, 0.012]}
-      - {body: forearm, position: [0.04, 0.0, 0.01]}
+      - {body: world, position: [0.0085, 0.0, -0.0288]}
+      - {wrap: {body: world, position: [0.0, 0.0, 0.0], radius: 0.015, side: 1}}
+      - {body: upper_arm, position: [0.15, 0.0, 0.012]}
+      - {wrap: {body: upper_arm, position: [0.30, 0.0, 0.0], radius: 0.020, side: 1}}
+      - {body: forearm, position: [-0.0158, 0.0, -0.0312]}
   - name: biarticular_extensor     # triceps long head
     max_force: 318.0
-    rest_length: 0.2198
-    max_length: 0.3839
+    rest_length: 0.3270
+    max_length: 0.4695
     path:
-      - {body: world, position: [0.0195, 0.0, -0.0229]}      # 3 cm at -0.87 rad
-      - {body: upper_arm, position: [0.05, 0.0, -0.01]}
-      - {body: upper_arm, position: [0.24, 0.0, -0.012]}
-      - {body: forearm, position: [-0.025, 0.0, -0.008]}
+      - {body: world, position: [-0.0295, 0.0, -0.0055]}
+      - {wrap: {body: world, position: [0.0, 0.0, 0.0], radius: 0.020, side: -1}}
+      - {body: upper_arm, position: [0.15, 0.0, -0.012]}
+      - {wrap: {body: upper_arm, position: [0.30, 0.0, 0.0], radius: 0.015, side: -1}}
+      - {body: forearm, position: [0.0271, 0.0, -0.0129]}
 end_effector: {name: hand, body: forearm, position: [0.33, 0.0, 0.0]}
 initial_posture: rest
 workspace:

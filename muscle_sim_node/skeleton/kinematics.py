@@ -30,12 +30,24 @@ def _cross_matrix(a):
 
 class Frames:
     """World rotations R (nb, 3, 3), origins p (nb, 3) and joint axes z (nb, 3) of the bodies
-    (tree order) at one posture; entry nb is the world (identity, origin)."""
+    (tree order) at one posture; entry nb is the world (identity, origin). With parallel joint
+    axes also sin, cos (nb + 1,) of the bodies' angles about the common axis (world: 0, 1),
+    R_b = I + sin K + (1 - cos) K^2; else None."""
 
-    __slots__ = ('R', 'p', 'z')
+    __slots__ = ('_R', 'p', 'z', 'sin', 'cos', '_K')
 
-    def __init__(self, R, p, z):
-        self.R, self.p, self.z = R, p, z
+    def __init__(self, R, p, z, sin=None, cos=None, K=None):
+        self._R, self.p, self.z, self.sin, self.cos, self._K = R, p, z, sin, cos, K
+
+    @property
+    def R(self):
+        """(nb + 1, 3, 3); with parallel axes formed on first use (the substep loop of a
+        planar model does not need it)."""
+        if self._R is None:
+            k, k2 = self._K
+            s, c = self.sin, self.cos
+            self._R = np.eye(3) + s[:, None, None] * k + (1.0 - c)[:, None, None] * k2
+        return self._R
 
 
 class Kinematics:
@@ -71,25 +83,23 @@ class Kinematics:
                                                          atol=1e-15))
         if self.parallel:
             self._theta = anc[:self.nb][:, self.joint_of_body].astype(np.float64)  # (nb, nb)
+            self._theta_w = np.vstack([self._theta, np.zeros((1, self.nb))])    # + world row
             self._kv = self.origin @ self.K[0].T                # K origin
             self._k2v = self.origin @ self.K2[0].T
-            self._world_R = self._eye[None]
-            self._world_p = np.zeros((1, 3))
+            self._k_pair = (self.K[0], self.K2[0])
 
     # --- frames -------------------------------------------------------------------------
     def frames(self, q) -> Frames:
         q = np.asarray(q, dtype=np.float64)
         if self.parallel:
             qb = q[self.joint_of_body]
-            theta = self._theta @ qb                        # body angles about the axis
-            s, c = np.sin(theta), np.cos(theta)
-            R = self._eye + s[:, None, None] * self.K[0] + (1.0 - c)[:, None, None] * self.K2[0]
-            sp, cp = np.sin(theta - qb), np.cos(theta - qb)  # the parents' angles
+            theta_w = self._theta_w @ qb                    # body angles about the axis, world 0
+            s_w, c_w = np.sin(theta_w), np.cos(theta_w)
+            sp, cp = s_w[self.parent], c_w[self.parent]     # the parents' angles
             w = self.origin + sp[:, None] * self._kv + (1.0 - cp)[:, None] * self._k2v
             # p_b = sum over b and its ancestors a of R_parent(a) origin_a (_theta is also the
-            # body-ancestry matrix)
-            return Frames(np.concatenate([R, self._world_R]),
-                          np.concatenate([self._theta @ w, self._world_p]), self.axis)
+            # body-ancestry matrix); R_b (Frames.R, lazy) = I + sin K + (1 - cos) K^2
+            return Frames(None, self._theta_w @ w, self.axis, s_w, c_w, self._k_pair)
         qb = q[self.joint_of_body]
         s, c = np.sin(qb), np.cos(qb)
         rj = self._eye + s[:, None, None] * self.K + (1.0 - c)[:, None, None] * self.K2

@@ -34,6 +34,13 @@ A model file (SI units: m, kg, s, rad, N; frame ``world``; lowercase names)::
       - name: shoulder_flexor
         path:                      # origin, optional via points, insertion
           - {body: world, position: [x, y, z]}       # position in that body's frame (m)
+          - {wrap: {body: world, position: [0, 0, 0], radius: 0.02, side: 1}}
+                                   # a wrapping cylinder between two fixed points (planar
+                                   # models only): centre in that body's frame, axis the
+                                   # plane's normal (+y), radius > 0 (m); side +1: from the
+                                   # previous to the next point the path turns round it in
+                                   # the right-hand sense about +y, -1 the other way; straight
+                                   # when the segment clears it on that side (paths.py)
           - {body: upper_arm, position: [x, y, z]}
         max_force: 572             # any muscles.PARAM_DEFAULTS key (model, max_force,
                                    # passive_fraction, rest_length, max_length,
@@ -53,8 +60,10 @@ Checks: unknown or missing keys, non-numbers and non-finite numbers, non-positiv
 inertias and periods, unknown bodies (also in paths and the end effector), a body without or
 with two parent joints, loops, inverted limits, a zero axis, a path of fewer than two points,
 a path on one body only (it crosses no joint), two consecutive path points that coincide at
-the reference pose (all joint angles 0), l_max <= l_0 of a linear muscle, a broken YAML file
-(validate.py). Defaults: plane null, gravity false, center_of_mass [0, 0, 0], origin [0, 0, 0],
+the reference pose (all joint angles 0), wraps: unknown body, non-positive radius, side not
++1/-1, a wrap first or last in a path, two wraps in a row, a wrap in a non-planar model, a
+neighbouring point inside the cylinder at the reference pose; l_max <= l_0 of a linear
+muscle, a broken YAML file (validate.py). Defaults: plane null, gravity false, center_of_mass [0, 0, 0], origin [0, 0, 0],
 damping 0, initial_posture rest, workspace = the joint limits, control_period 0.02,
 substep 0.005, max_episode_steps 100, success_threshold 0.005, success_reward 5.0,
 activation_dynamics false; muscle parameters: muscles.PARAM_DEFAULTS.
@@ -129,7 +138,16 @@ class Joint:
 class MusclePath:
     name: str
     bodies: tuple                    # body name per point ('world' for the ground)
-    positions: np.ndarray            # (k, 3) in each point's body frame
+    positions: np.ndarray            # (k, 3) in each point's body frame (a wrap: its centre)
+    radii: np.ndarray | None = None  # (k,) wrap radius (m), 0 for a fixed point; None: no wraps
+    sides: np.ndarray | None = None  # (k,) wrap side +1 / -1, 0 for a fixed point
+
+    @property
+    def is_wrap(self) -> np.ndarray:
+        """(k,) bool: which points are wrapping cylinders."""
+        if self.radii is None:
+            return np.zeros(len(self.bodies), dtype=bool)
+        return np.asarray(self.radii) > 0
 
 
 @dataclass(frozen=True, eq=False)

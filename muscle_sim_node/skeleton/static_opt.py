@@ -11,13 +11,16 @@
 3. min sum a_i^2 s.t. G a = b, 0 <= a <= 1: scipy SLSQP from the bounded least-squares start
    (scipy lsq_linear), as muscle_sim_node/static_opt.py does for the point mass; the bounded
    least-squares excitation is kept when SLSQP fails.
-4. Stability (``stability_margin`` kappa > 0, default 1 N m/rad): the equilibrium must also
+4. Stability (``stability_margin`` kappa > 0, default 2 N m/rad): the equilibrium must also
    be stable, i.e. the joint stiffness K(q, a) = -d(r^T T + Q_g)/dq must have its smallest
-   eigenvalue >= kappa. With straight path segments a muscle's moment arm varies with the
-   angle, and its tension times dr/dq (a 'geometric' stiffness of either sign) can make the
-   minimum-effort equilibrium unstable or barely stable: in arm2d_6 its smallest stiffness
-   eigenvalue falls to ~0.03 N m/rad in the workspace, and the arm creeps to the target for
-   tens of seconds (docs/SKELETON.md has the figures).
+   eigenvalue >= kappa. Where a muscle's moment arm varies with the angle (straight path
+   segments), its tension times dr/dq is a 'geometric' stiffness of either sign that can make
+   the minimum-effort equilibrium unstable or barely stable. arm2d_6's moment arms are
+   constant (wrapping cylinders), so its plain minimum is stable, but soft (smallest
+   stiffness eigenvalue ~0.27 N m/rad in the workspace): against the muscle damping the arm
+   creeps to the target for over 10 s, and a held baseline excitation reaches 5 mm within
+   the 4 s episode only ~3 times in 4 with kappa = 1, every time with kappa = 2
+   (docs/SKELETON.md has the figures).
    K is affine in a (tension is, and so is its length derivative: T = alpha a + beta), so
    K(a) = K_0 + sum_i a_i K_i (central differences in q, exact for that affine form up to
    rounding): the constraint lambda_min(K(a)) >= kappa (gradient v^T K_i v) asks for the
@@ -140,7 +143,7 @@ class ArmStaticSolution:
 class ArmStaticOptimization:
     """Minimum sum-of-squares excitations holding the hand at a target (module doc)."""
 
-    def __init__(self, model: Model | str, stability_margin: float = 1.0):
+    def __init__(self, model: Model | str, stability_margin: float = 2.0):
         self.model = load_model(model) if not isinstance(model, Model) else model
         self.paths = PathSet(self.model)
         self.muscles = MuscleSet(self.model.muscles)
@@ -242,7 +245,7 @@ def main(argv=None):
     ap.add_argument('--model', default='arm2d_6')
     ap.add_argument('--targets', type=int, default=40)
     ap.add_argument('--seconds', type=float, nargs='+', default=[10.0, 15.0])
-    ap.add_argument('--margins', type=float, nargs='+', default=[0.0, 1.0])
+    ap.add_argument('--margins', type=float, nargs='+', default=[0.0, 1.0, 2.0])
     ap.add_argument('--seed', type=int, default=1)
     ap.add_argument('--episodes', type=int, default=50,
                     help='env episodes with the baseline as the policy (0: skip)')

@@ -11,6 +11,9 @@ from .model import (BODY_KEYS, GRAVITY, JOINT_KEYS, MIN_SEGMENT, MUSCLE_KEYS, NA
                     SHAPES, TOP_KEYS, WORLD, WORLD_ALIASES, Body, Joint, Model, ModelError,
                     MusclePath)
 
+#: keys of a wrap point {wrap: {...}}
+WRAP_KEYS = {'body', 'position', 'radius', 'side'}
+
 
 # --- field checks -----------------------------------------------------------------------------
 class _Checker:
@@ -235,25 +238,52 @@ def model_from_dict(data: dict, source: str = '<dict>', default_name: str = 'cus
         if mname in names:
             chk.fail(f'{where}.name', f'{mname!r} is already used')
         pts = chk.seq(f'{where}.path', m['path'], min_len=2)
-        pbodies, ppos = [], []
+        pbodies, ppos, pradii, psides = [], [], [], []
         for k, pt in enumerate(pts):
             pw = f'{where}.path[{k}]'
+            if isinstance(pt, dict) and 'wrap' in pt:
+                chk.mapping(pw, pt, {'wrap'}, required=('wrap',))
+                ww = f'{pw}.wrap'
+                wrap = chk.mapping(ww, pt['wrap'], WRAP_KEYS, required=sorted(WRAP_KEYS))
+                if plane != 'xz':
+                    chk.fail(ww, "wrapping cylinders need a planar model (plane: xz): the "
+                             "cylinder axis is the plane's normal")
+                if k == 0 or k == len(pts) - 1:
+                    chk.fail(ww, 'a wrap cannot be the first or last point of a path (it '
+                             'lies between two fixed points)')
+                if pradii and pradii[-1] > 0:
+                    chk.fail(ww, f'two wraps in a row (path[{k - 1}] is one) are not '
+                             f'supported: put a fixed (via) point between them')
+                pbodies.append(body_ref(f'{ww}.body', wrap['body']))
+                ppos.append(chk.vector(f'{ww}.position', wrap['position']))
+                pradii.append(chk.number(f'{ww}.radius', wrap['radius'], positive=True))
+                side = wrap['side']
+                if isinstance(side, bool) or side not in (1, -1):
+                    chk.fail(f'{ww}.side', f'expected +1 or -1 (the sense round the cylinder '
+                             f'about +y, from the previous point to the next), got {side!r}')
+                psides.append(float(side))
+                if abs(ppos[-1][1]) > 1e-12:
+                    chk.fail(f'{ww}.position[1]', 'must be 0 in a planar model')
+                continue
             chk.mapping(pw, pt, {'body', 'position'}, required=('body', 'position'))
             pbodies.append(body_ref(f'{pw}.body', pt['body']))
             ppos.append(chk.vector(f'{pw}.position', pt['position']))
+            pradii.append(0.0)
+            psides.append(0.0)
+            if plane == 'xz' and abs(ppos[-1][1]) > 1e-12:
+                chk.fail(f'{pw}.position[1]', 'must be 0 in a planar model')
         if len(set(pbodies)) < 2:
             chk.fail(f'{where}.path', f'all points are on {pbodies[0]!r}: the muscle crosses '
                      f'no joint')
-        if plane == 'xz':
-            for k, pos in enumerate(ppos):
-                if abs(pos[1]) > 1e-12:
-                    chk.fail(f'{where}.path[{k}].position[1]', 'must be 0 in a planar model')
         merged = {**PARAM_DEFAULTS, **defaults, **_muscle_params(chk, where, m)}
         if merged['model'] == LINEAR and merged['max_length'] <= merged['rest_length']:
             chk.fail(f'{where}.max_length', f'l_max must be > l_0 (rest_length), got '
                      f'{merged["max_length"]} <= {merged["rest_length"]}')
         names.append(mname)
-        paths.append(MusclePath(mname, tuple(pbodies), _frozen(ppos)))
+        wraps = any(r > 0 for r in pradii)
+        paths.append(MusclePath(mname, tuple(pbodies), _frozen(ppos),
+                                _frozen(pradii) if wraps else None,
+                                _frozen(psides) if wraps else None))
         params.append(merged)
 
     ee = chk.mapping('end_effector', data['end_effector'], {'name', 'body', 'position'},
@@ -330,16 +360,26 @@ def model_from_dict(data: dict, source: str = '<dict>', default_name: str = 'cus
 
 
 def _check_segments(chk, model: Model):
-    """Two consecutive path points that coincide at the reference pose (q = 0): the unit
-    vector of that segment is undefined."""
+    """At the reference pose (q = 0): two consecutive fixed path points that coincide (the unit
+    vector of that segment is undefined); a wrap's neighbouring point inside its circle."""
     from .kinematics import Kinematics
     kin = Kinematics(model)
     frames = kin.frames(np.zeros(model.num_joints))
     for i, path in enumerate(model.paths):
         pts = kin.world_points(frames, path.bodies, path.positions)
-        gaps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-        bad = np.flatnonzero(gaps < MIN_SEGMENT)
-        if len(bad):
-            k = int(bad[0])
-            chk.fail(f'muscles[{i}].path[{k + 1}]', f'coincides with path[{k}] at the reference '
-                     f'pose (all joint angles 0): zero-length segment')
+        wrap = path.is_wrap
+        for k in range(len(pts) - 1):
+            if wrap[k] or wrap[k + 1]:
+                continue
+            if np.linalg.norm(pts[k + 1] - pts[k]) < MIN_SEGMENT:
+                chk.fail(f'muscles[{i}].path[{k + 1}]', f'coincides with path[{k}] at the '
+                         f'reference pose (all joint angles 0): zero-length segment')
+        for k in np.flatnonzero(wrap):
+            radius = float(path.radii[k])
+            for nb in (k - 1, k + 1):
+                d = pts[nb] - pts[k]
+                dist = float(np.hypot(d[0], d[2]))
+                if dist <= radius * (1.0 + 1e-9):
+                    chk.fail(f'muscles[{i}].path[{k}].wrap.radius', f'path[{nb}] lies inside '
+                             f'the cylinder at the reference pose (all joint angles 0): '
+                             f'{dist:.6g} m from its centre, radius {radius:g} m')

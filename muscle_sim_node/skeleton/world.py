@@ -1,19 +1,31 @@
-"""The PyBullet world of a skeleton model: the generated URDF loaded in a DIRECT client, muscle
-forces applied along the paths every substep.
+"""The PyBullet world of a skeleton model: the generated URDF loaded in a DIRECT client, the
+muscles' joint torques applied every substep.
 
 Per substep: the joint positions and velocities (one getJointStates call) give, through the
-numpy kinematics (kinematics.py, exact), the world positions and velocities of all path points;
-the muscle law of muscles.py (ConstantExcitationKernel: MuscleSet's formulas with the
-activation folded in) at the paths' lengths, plus the muscle damping d_m dL/dt, gives the
-tensions; the force at each attachment and via point on a bone (paths.py) is applied with
-applyExternalForce at that point in WORLD_FRAME; then stepSimulation (Bullet's Featherstone
-multibody, semi-implicit Euler, joint limits as constraints, the URDF joint damping). An
-overshoot past a limit, which Bullet's limit constraint leaves uncorrected, is removed before
-the next substep and at the end of each advance() (_onto_limits).
+numpy kinematics (kinematics.py, exact), the paths' nodes (attachment and via points, wrap
+tangent points) and dL/dq (paths.py); the muscle law of muscles.py (ConstantExcitationKernel:
+MuscleSet's formulas with the activation folded in) at the paths' lengths, plus the muscle
+damping d_m dL/dt (dL/dt = dL/dq qd), gives the tensions T; the joint torques -dL/dq^T T =
+r^T T -- the generalised force of the forces the paths exert at their nodes (applied_forces();
+tested to do that virtual work) -- go to setJointMotorControlArray(TORQUE_CONTROL) (the
+velocity motors are off); then stepSimulation (Bullet's Featherstone multibody, semi-implicit
+Euler, joint limits as constraints, the URDF joint damping). An overshoot past a limit, which
+Bullet's limit constraint leaves uncorrected, is removed before the next substep and at the
+end of each advance() (_onto_limits).
+
+Why joint torques and not applyExternalForce at the nodes (the first version did that): for a
+WORLD_FRAME force Bullet takes the lever arm from the link's cached pose, and after a
+stepSimulation that cache holds the pose of the step before (measured: getLinkState without
+computeForwardKinematics lags by one step; the accelerations differed from M^-1 (J^T F - c)
+from the second substep on, and correcting the points by that lag made them exact). The lag
+pumped energy into oscillations (arm2d_6, all damping off, excitations 0.3 held, started
+0.1 rad off the equilibrium: the energy grew by 0.93 J in 3 s at h = 5 ms, 0.025 J at 1 ms;
+with the joint torques it stays within 3e-4 J of its start). The torques are also one call
+instead of one per node.
 
 Forces are explicit; the substep is the model's (an accuracy and stability choice: for arm2d_6
-at full excitation the fastest mode is ~37 rad/s and the fastest damping rate ~34 /s over the
-joint limits, so omega h ~ 0.19 and h c / I ~ 0.17 at h = 5 ms).
+at full excitation the fastest mode is ~25 rad/s and the fastest damping rate ~68 /s over the
+joint limits, so omega h ~ 0.12 and h c / I ~ 0.34 at h = 5 ms).
 
 Activation dynamics (model key activation_dynamics): the held excitation drives the activations
 through activation.ActivationDynamics, integrated exactly over each substep before its force;
@@ -152,22 +164,30 @@ class SkeletonWorld:
         return self.muscles.tension(length, self._activation, rate)
 
     # --- stepping -----------------------------------------------------------------------------
-    def _forces(self, q, qd, kernel):
+    def _forces(self, q, qd, kernel, frames=None):
         """(body-point forces (K, 3) N, their world positions (K, 3)) at state (q, qd): the
         muscle law through `kernel` (elastic tension at the activation) plus muscle damping
         d_m dL/dt, distributed along the paths (paths.py)."""
-        kin, paths = self.kin, self.paths
-        fr = kin.frames(q)
-        pts = paths.points(fr)
-        d = pts[paths.seg_b] - pts[paths.seg_a]
-        seg = np.sqrt(np.einsum('ij,ij->i', d, d))
-        u = d / seg[:, None]
-        t = kernel(paths.S @ seg)[0]
+        paths = self.paths
+        fr = self.kin.frames(q) if frames is None else frames
+        length, u, pts, kin_pts = paths.state(fr)
+        t = kernel(length)[0]
         if self.muscles.has_damping:
-            vel = kin.point_velocities(fr, paths.moving, pts, qd)
-            rate = paths.S @ np.einsum('sd,sd->s', u, vel[paths.seg_b] - vel[paths.seg_a])
-            t = t + self.muscles.damping * rate
+            t = t + self.muscles.damping * paths.rates(fr, u, kin_pts, qd)
         return paths.D @ (t[paths.seg_muscle][:, None] * u), pts[paths.on_body]
+
+    def _torques(self, q, qd, kernel):
+        """The muscles' joint torques (nq,) N m at state (q, qd): -dL/dq^T T = r^T T, the
+        generalised force of the point forces (their virtual work; tested), with T the
+        muscle law through `kernel` plus muscle damping d_m dL/dt, dL/dt = dL/dq qd."""
+        paths = self.paths
+        fr = self.kin.frames(q)
+        length, u, _, kin_pts = paths.state(fr)
+        g = paths.dldq(fr, u, kin_pts)
+        t = kernel(length)[0]
+        if self.muscles.has_damping:
+            t = t + self.muscles.damping * (g @ qd)
+        return -(t @ g)
 
     def _onto_limits(self, states):
         """Bullet's multibody joint-limit constraint stops a joint at its limit but leaves the
@@ -183,21 +203,23 @@ class SkeletonWorld:
         return out
 
     def applied_forces(self):
-        """[(link index, force (3,), world point (3,)), ...]: what the next substep applies
-        (without activation dynamics' update), for tests and inspection."""
+        """[(link index, force (3,), world point (3,)), ...]: the forces the paths exert at
+        their nodes at the current state (without activation dynamics' update); the next
+        substep applies their generalised force as joint torques. For tests and inspection."""
         q, qd = self.joint_state()
         f, x = self._forces(q, qd, ConstantExcitationKernel(self.muscles, self._activation))
         return list(zip(self._force_links, f, x))
 
     def advance(self, substeps: int | None = None):
         """Advance `substeps` substeps (default: one control period) with the held excitation.
-        Per substep: one getJointStates, ~25 small numpy operations (kinematics, paths, the
-        muscle law as muscles.ConstantExcitationKernel, which folds the activation in), one
-        applyExternalForce per attachment/via point on a bone, one stepSimulation."""
+        Per substep: one getJointStates, ~40 small numpy operations (kinematics, paths and
+        wraps, the muscle law as muscles.ConstantExcitationKernel, which folds the activation
+        in, the generalised force of the point forces), one setJointMotorControlArray
+        (TORQUE_CONTROL: the muscles' joint torques), one stepSimulation."""
         n = self.substeps_per_control if substeps is None else int(substeps)
         cid, body, ids = self.client, self.body, self.joint_ids
-        get_states, apply, step = p.getJointStates, p.applyExternalForce, p.stepSimulation
-        world, links, forces_at = p.WORLD_FRAME, self._force_links, self._forces
+        get_states, motor, step = p.getJointStates, p.setJointMotorControlArray, p.stepSimulation
+        torque_mode, torques_at = p.TORQUE_CONTROL, self._torques
         act_dyn, h = self.activation_dynamics, self.substep
         kernel = ConstantExcitationKernel(self.muscles, self._activation)
         array, bounds = np.array, self._bounds
@@ -210,9 +232,8 @@ class SkeletonWorld:
             if act_dyn is not None:
                 self._activation = act_dyn.step(self._activation, self._excitation, h)
                 kernel = ConstantExcitationKernel(self.muscles, self._activation)
-            forces, where = forces_at(q, qd, kernel)
-            for link, f, x in zip(links, forces.tolist(), where.tolist()):
-                apply(body, link, f, x, world, physicsClientId=cid)
+            motor(body, ids, torque_mode, forces=torques_at(q, qd, kernel).tolist(),
+                  physicsClientId=cid)
             step(physicsClientId=cid)
         st = get_states(body, ids, physicsClientId=cid)     # the state observers will read
         if any(s[0] < lo or s[0] > hi for s, (lo, hi) in zip(st, bounds)):
@@ -223,14 +244,11 @@ class SkeletonWorld:
         """(q, hand (3,), tensions (n,)) at the current state, from one joint-state read."""
         q, qd = self.joint_state()
         fr = self.kin.frames(q)
-        pts = self.paths.points(fr)
-        seg, u = self.paths.segments(pts)
-        vel = self.kin.point_velocities(fr, self.paths.moving, pts, qd)
-        rate = self.paths.S @ np.einsum('sd,sd->s', u, vel[self.paths.seg_b] -
-                                        vel[self.paths.seg_a])
+        length, u, _, kin_pts = self.paths.state(fr)
+        rate = self.paths.rates(fr, u, kin_pts, qd)
         _, body, pos = self.model.end_effector
         hand = self.kin.world_points(fr, [body], [pos])[0]
-        return q, hand, self.muscles.tension(self.paths.S @ seg, self._activation, rate)
+        return q, hand, self.muscles.tension(length, self._activation, rate)
 
     def step_control(self, excitation=None):
         if excitation is not None:
