@@ -76,9 +76,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from ..muscles import PARAM_DEFAULTS, MuscleParams
+from ..yamlfile import read_mapping
 
 WORLD = 'world'
 WORLD_ALIASES = ('world', 'ground')
@@ -254,19 +254,7 @@ def load_model(name_or_path, **overrides) -> Model:
         return name_or_path.with_overrides(**overrides) if overrides else name_or_path
     path = resolve_model_path(name_or_path)
     source = str(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding='utf-8'))
-    except yaml.YAMLError as err:
-        mark = getattr(err, 'problem_mark', None)
-        at = f' at line {mark.line + 1}, column {mark.column + 1}' if mark is not None else ''
-        problem = getattr(err, 'problem', None) or type(err).__name__
-        raise ModelError(source, '<yaml>', f'not valid YAML{at}: {problem}') from None
-    except UnicodeDecodeError as err:
-        raise ModelError(source, '<file>', f'not UTF-8 text (byte {err.start})') from None
-    except OSError as err:
-        raise ModelError(source, '<file>', f'cannot read: {err.strerror or err}') from None
-    if not isinstance(data, dict):
-        raise ModelError(source, '<top>', 'a model file must be a mapping')
+    data = read_mapping(path, ModelError, 'model')
     bad = set(overrides) - OVERRIDABLE
     if bad:
         raise ModelError(source, sorted(bad)[0],
