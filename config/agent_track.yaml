@@ -21,10 +21,11 @@ learning:
   warmup_steps: 200
   backward: cpp
 replay:
-  hindsight: true           # a tracking episode relabelled with the path P took as the reference
-                            # (TrackingEnv.relabel_path): each step's (observation along the
-                            # achieved path, excitation) is a pair for hindsight_bc
-  hindsight_bc: 1.0         # regress mu onto those pairs with this weight
+  hindsight: false          # true: each tracking episode is also relabelled with the path P took
+                            # as the reference (TrackingEnv.relabel_path), one (observation,
+                            # excitation) pair per step for hindsight_bc; measured better on
+                            # 1 of 4 runs, worse on 3 (docs/TRACKING.md): off
+  hindsight_bc: 0.0         # with hindsight: the weight of the regression onto those pairs (1.0)
   hindsight_future: 0       # (reaching only: 'future' target points)
   hindsight_model: 0.0      # (reaching only: f(a) -> a target point)
   buffer_capacity: 100000

@@ -125,7 +125,7 @@ def test_train_cli_picks_the_tracking_config_and_learns(tmp_path, capsys):
     result = json.loads((run / 'eval.json').read_text())
     cfg = load_agent_config(TRACK_CONFIG_PATH)
     stored = json.loads((run / 'config.json').read_text())['config']
-    assert stored['observation'] == cfg.observation and stored['hindsight_bc'] > 0
+    assert stored['observation'] == cfg.observation and stored['gamma'] == cfg.gamma
     agent = NAFAgent.load(run / 'checkpoint_final.pt')
     assert agent.config.observation == cfg.observation
     assert result['eval']['metric'] == 'tracking'
@@ -180,7 +180,8 @@ def test_hindsight_along_the_path_the_point_mass_took():
 def test_the_driver_makes_one_pair_per_step_of_a_tracking_episode():
     from naf_agent_node.agent import NAFAgent
     from naf_agent_node.episode import END, EpisodeDriver, StepReport
-    cfg = load_agent_config(TRACK_CONFIG_PATH, ['warmup_steps=100000'])
+    cfg = load_agent_config(TRACK_CONFIG_PATH, ['warmup_steps=100000', 'hindsight=true',
+                                                'hindsight_bc=1.0'])
     e = make_agent_env('point2d_6_track', cfg)
     agent = NAFAgent.for_env(e, cfg, seed=0)
     seen = []
@@ -200,3 +201,15 @@ def test_the_driver_makes_one_pair_per_step_of_a_tracking_episode():
     driver.end_episode(0)
     assert seen == [k + 1] and agent.replay.back_pairs.size == k
     e.close()
+
+
+def test_the_trainer_hooks_path_hindsight_when_the_config_asks():
+    from naf_agent_node.agent import NAFAgent
+    from naf_agent_node.train import Trainer
+    cfg = load_agent_config(TRACK_CONFIG_PATH, ['hindsight=true', 'hindsight_bc=1.0',
+                                                'warmup_steps=100'])
+    env = make_agent_env('point2d_6_track', cfg)
+    agent = NAFAgent.for_env(env, cfg, seed=0)
+    Trainer(agent, env, None, seed=0, progress=False).run(900)     # two 400-step episodes
+    assert agent.replay.back_pairs.size == 800
+    env.close()
