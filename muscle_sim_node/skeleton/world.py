@@ -13,14 +13,12 @@ Euler, joint limits as constraints, the URDF joint damping). An overshoot past a
 Bullet's limit constraint leaves uncorrected, is removed before the next substep and at the
 end of each advance() (_onto_limits).
 
-Why joint torques and not applyExternalForce at the nodes (the first version did that): for a
+Why joint torques and not applyExternalForce at the nodes: for a
 WORLD_FRAME force Bullet takes the lever arm from the link's cached pose, and after a
-stepSimulation that cache holds the pose of the step before (measured: getLinkState without
-computeForwardKinematics lags by one step; the accelerations differed from M^-1 (J^T F - c)
-from the second substep on, and correcting the points by that lag made them exact). The lag
-pumped energy into oscillations (arm2d_6, all damping off, excitations 0.3 held, started
-0.1 rad off the equilibrium: the energy grew by 0.93 J in 3 s at h = 5 ms, 0.025 J at 1 ms;
-with the joint torques it stays within 3e-4 J of its start). The torques are also one call
+stepSimulation that cache holds the pose of the step before (getLinkState without
+computeForwardKinematics lags by one step; the accelerations differ from M^-1 (J^T F - c) from
+the second substep on). The lag pumps energy into oscillations (docs/SKELETON.md); with the
+joint torques the energy of an undamped arm stays within 3e-4 J of its start. The torques are also one call
 instead of one per node.
 
 Forces are explicit; the substep is the model's (an accuracy and stability choice: for arm2d_6
