@@ -416,8 +416,8 @@ class NafAgentNode(Node):
         self.write_plots()
 
     def write_plots(self):
-        """learning_curve.png (train mode), error_histogram.png, trajectories.png in run_dir,
-        as the in-process trainer writes them. A plot that fails is logged, not fatal."""
+        """The run folder's plots, as the in-process trainer writes them (plots.write_run_plots);
+        a plot that fails is logged, not fatal."""
         # matplotlib's font cache and config in the run folder, not in the user's home
         os.environ.setdefault('MPLCONFIGDIR', str(self.run_dir.resolve() / 'logs' / 'matplotlib'))
         from naf_agent_node import plots
@@ -425,26 +425,14 @@ class NafAgentNode(Node):
         if first is None:
             return
         self.episode_log.flush()
-        title = first.layout.env_name
-        anchors = np.array([from_point(p) for p in first.layout.anchors])
-        jobs = [('error_histogram', lambda path: plots.error_histogram(
-                    self.driver.eval_distances, path, threshold=float(
-                        first.layout.success_threshold), title=title)),
-                ('trajectories', lambda path: plots.trajectories(
-                    [p for _, p in self.driver.eval_paths],
-                    [t for t, _ in self.driver.eval_paths], path, anchors, title=title))]
-        if first.tracking is not None:   # every step's error; no point targets to draw
-            jobs = [('error_histogram', lambda path: plots.error_histogram(
-                np.concatenate(self.eval_path_errors or [np.zeros(0)]), path, title=title,
-                what=('tracking error', 'steps')))]
-        if self.mode == 'train':
-            jobs.insert(0, ('learning_curve', lambda path: plots.learning_curve(
-                self.run_dir / 'episodes_train.csv', path, title=title)))
-        for name, plot in jobs:
-            try:
-                plot(self.run_dir / f'{name}.png')
-            except Exception as err:  # noqa: BLE001 - matplotlib missing, a font, a full disk
-                self.get_logger().warning(f'{name}.png not written: {type(err).__name__}: {err}')
+        plots.write_run_plots(
+            self.run_dir, title=first.layout.env_name,
+            anchors=np.array([from_point(p) for p in first.layout.anchors]),
+            threshold=float(first.layout.success_threshold),
+            final_distances=self.driver.eval_distances, paths=self.driver.eval_paths,
+            path_errors=self.eval_path_errors if first.tracking is not None else None,
+            learning_csv=self.run_dir / 'episodes_train.csv' if self.mode == 'train' else None,
+            warn=self.get_logger().warning)
 
     def threshold_request(self, s: Link) -> float:
         """The d_thres this simulator is asked to apply from its next episode on: the
@@ -458,6 +446,7 @@ class NafAgentNode(Node):
     def publish_diagnostics(self):
         counts = {**self.refused.counts, 'episodes_ended_from_copy': self.ended_from_copy,
                   **(self.server.counts if self.server is not None else {}),
+                  **({'track_trajectory_ready': self.server.ready} if self.server else {}),
                   **{f'faults_{k}': v for k, v in self.driver.faults.items()
                      if not isinstance(v, list)}}
         pinned = ', '.join(f"{s.namespace or '/'}: {s.layout.env_name}" for s in self.links

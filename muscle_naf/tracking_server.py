@@ -121,6 +121,15 @@ class TrackServer:
     def link(self):
         return self.node.links[0]
 
+    @property
+    def ready(self) -> bool:
+        """A goal sent now would be taken if valid (diagnostics: track_trajectory_ready): the
+        node serves, a tracking simulator's layout is pinned, no goal runs."""
+        node, s = self.node, self.link
+        return bool(node.serving and node.agent is not None and s.layout is not None and
+                    not s.mismatched and s.tracking is not None and self.goal is None and
+                    self.pending is None)
+
     def progress_line(self) -> str:
         c = self.counts
         return (f"serving track_trajectory: {c['goals_succeeded']} goals done, "

@@ -131,6 +131,32 @@ def write_all(run_dir, eval_result, env, threshold=None, title=''):
     return [p for p in out if p is not None]
 
 
+def write_run_plots(run_dir, title, anchors, threshold, final_distances, paths,
+                    path_errors=None, learning_csv=None, warn=print):
+    """The ROS agent node's run folder: learning_curve.png (learning_csv given),
+    error_histogram.png (of the final distances, or with path_errors of every tracking step)
+    and trajectories.png (paths: (target, positions) pairs; not for tracking). A plot that
+    fails goes to warn(text), the others are still written."""
+    run_dir = pathlib.Path(run_dir)
+    if path_errors is not None:
+        jobs = [('error_histogram', lambda path: error_histogram(
+            np.concatenate(list(path_errors) or [np.zeros(0)]), path, title=title,
+            what=('tracking error', 'steps')))]
+    else:
+        jobs = [('error_histogram', lambda path: error_histogram(
+                    final_distances, path, threshold=threshold, title=title)),
+                ('trajectories', lambda path: trajectories(
+                    [p for _, p in paths], [t for t, _ in paths], path, anchors, title=title))]
+    if learning_csv is not None:
+        jobs.insert(0, ('learning_curve', lambda path: learning_curve(learning_csv, path,
+                                                                      title=title)))
+    for name, plot in jobs:
+        try:
+            plot(run_dir / f'{name}.png')
+        except Exception as err:  # noqa: BLE001 - matplotlib missing, a font, a full disk
+            warn(f'{name}.png not written: {type(err).__name__}: {err}')
+
+
 # --- trajectory tracking (naf_agent_node.track) ---------------------------------------------
 def tracking_path(runs, out_png, anchors=None, unit=('mm', 1000.0), title=''):
     """Achieved paths of each run (dict name -> cmc.TrackingRun) over the target, x-z plane

@@ -208,6 +208,8 @@ def test_short_seeded_training_over_dds_beats_random_policy(tmp_path):
     assert res.returncode == 0, res.stdout + res.stderr
     stats = json.loads((tmp_path / 'run' / 'evaluation.json').read_text())
     assert stats['n'] == 40
+    for plot in ('learning_curve', 'error_histogram', 'trajectories'):   # as the trainer's
+        assert (tmp_path / 'run' / f'{plot}.png').stat().st_size > 1000, plot
     rnd = random_policy_final_distances('point2d_6', 40, seed=777, max_episode_steps=50)
     print('NAF over DDS', stats, 'random mean', rnd.mean())
     assert stats['mean'] < 0.6 * rnd.mean(), (stats['mean'], rnd.mean())

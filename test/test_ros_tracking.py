@@ -1,6 +1,7 @@
 """Trajectory tracking over real DDS: the tracking simulator node, training a tracker through the
 nodes, and the agent node's TrackTrajectory action (separate processes, this test process's
 own ROS_DOMAIN_ID)."""
+import csv
 import json
 import math
 import subprocess
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 import rclpy
 from action_msgs.msg import GoalStatus
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point, PointStamped, PoseStamped
 from nav_msgs.msg import Path
 from rclpy.action import ActionClient
@@ -222,18 +224,24 @@ def trained(tmp_path_factory):
 
 def test_training_a_tracker_through_the_nodes(trained):
     run, out, summaries = trained
-    train = [s for s in summaries if s.mode == 'train']
-    evaluated = [s for s in summaries if s.mode == 'evaluate']
-    assert len(train) >= 2 and len(evaluated) == 1, [(s.mode, s.steps) for s in summaries]
-    assert all(s.steps > 100 and not s.success for s in summaries)   # whole trajectories
-    assert train[-1].total_steps >= 600
-    assert all(s.total_reward < 0 for s in summaries)
+    # the node's own episode log (the topic's first summaries may go out before this
+    # watcher's subscription is matched); every summary the watcher got is one of its rows
+    with open(run / 'episodes_train.csv') as f:
+        rows = list(csv.DictReader(f))
+    train = [r for r in rows if r['mode'] == 'train']
+    evaluated = [r for r in rows if r['mode'] == 'evaluate']
+    assert len(train) >= 2 and len(evaluated) == 1, rows
+    assert all(int(r['length']) > 100 and r['success'] == '0' for r in rows), rows
+    assert int(train[-1]['total_steps']) >= 600
+    assert all(float(r['return']) < 0 for r in rows)
+    logged = {(r['mode'], int(r['episode']), int(r['length'])) for r in rows}
+    assert summaries and all((s.mode, s.episode, s.steps) in logged for s in summaries)
     stats = json.loads((run / 'evaluation.json').read_text())
     assert stats['metric'] == 'tracking' and stats['n'] == 1
-    assert stats['steps'] == evaluated[0].steps and stats['rmse'] > 0
+    assert stats['steps'] == int(evaluated[0]['length']) and stats['rmse'] > 0
     assert 'metric=tracking' in out and (run / 'checkpoint_final.pt').is_file()
-    rows = (run / 'episodes_train.csv').read_text().splitlines()
-    assert len(rows) == 1 + len(summaries)
+    assert (run / 'learning_curve.png').is_file() and (run / 'error_histogram.png').is_file()
+    assert not (run / 'trajectories.png').exists()       # no point targets to draw
     training = json.loads((run / 'training.json').read_text())
     assert training['faults']['episodes_discarded'] == 0
 
@@ -264,6 +272,21 @@ class ActionUser:
             if predicate():
                 return
         raise AssertionError(f'timed out after {timeout} s waiting for {what}')
+
+    def wait_ready(self, timeout=60):
+        """Until the agent node's diagnostics say a goal would be taken now."""
+        seen = {}
+
+        def on_diag(msg):
+            for st in msg.status:
+                if st.hardware_id == 'naf_agent_node':
+                    seen.update({kv.key: kv.value for kv in st.values})
+        sub = self.node.create_subscription(DiagnosticArray, 'diagnostics', on_diag, 10)
+        try:
+            self.spin_until(lambda: seen.get('track_trajectory_ready') == 'True', timeout,
+                            'the agent node ready to serve')
+        finally:
+            self.node.destroy_subscription(sub)
 
     def send(self, positions, control_period=0.0, frame='world', stamps=None):
         path = Path()
@@ -297,6 +320,7 @@ def server(trained):
     agent = start('naf_agent_node', '-p', 'mode:=evaluate', '-p', f'checkpoint:={run}/checkpoint_final.pt',
                   '-p', 'eval_episodes:=0', '-p', 'serve:=true', '-p', f'run_dir:={run}/serve')
     user = ActionUser()
+    user.wait_ready()
     yield run, user
     user.node.destroy_node()
     outs = [stop(agent), stop(sim)]
