@@ -5,7 +5,9 @@
         [--control-period S]
 
 --env: a tracking env id (``<layout>_track``, muscle_sim_node.envs). --trajectory: a 't,x,y,z'
-CSV file (trajectories.load_csv, resampled to the control period) or a spec string
+CSV file (trajectories.load_csv, resampled to the control period), a rosbag2 bag (folder or
+.mcap/.db3 file) with a PoseStamped or PointStamped stream in frame world, ``BAG[:TOPIC]``
+(trajectory_bag.load_bag: header stamps give the times), or a spec string
 (trajectories.parse_spec, e.g. 'circle:radius=0.02,lap=0.5', 'figure8:size=0.02,lap=0.5');
 either way checked against the layout's motion domain (points more than 2 mm outside it are
 refused). --control-period: s (default: the env's, 10 ms).
@@ -92,7 +94,8 @@ def _parse(argv):
     p = _Parser(prog='python -m naf_agent_node.track',
                 description='Track a trajectory with a NAF checkpoint or a baseline.')
     p.add_argument('--env', required=True, help='tracking env id, e.g. point2d_6_track')
-    p.add_argument('--trajectory', required=True, help="a 't,x,y,z' CSV file or a spec string")
+    p.add_argument('--trajectory', required=True,
+                   help="a 't,x,y,z' CSV file, a bag BAG[:TOPIC] or a spec string")
     p.add_argument('--checkpoint', default=None, help='NAF checkpoint to run as the tracker')
     p.add_argument('--baseline', default=None, choices=BASELINES,
                    help='run this baseline alone (no checkpoint)')
@@ -132,9 +135,20 @@ def _make_env(name: str, control_period, agent=None):
     return env
 
 
+def _trajectory_kind(text: str) -> str:
+    from muscle_sim_node.trajectory_bag import is_bag
+    if is_bag(text) or is_bag(text.rpartition(':')[0]):
+        return 'bag'
+    return 'file' if os.path.isfile(text) else 'spec'
+
+
 def _load_trajectory(text: str, task):
     from muscle_sim_node.trajectories import load_csv, parse_spec
+    from muscle_sim_node.trajectory_bag import is_bag, load_bag
     try:
+        bag, _, topic = text.rpartition(':') if not is_bag(text) else (text, '', '')
+        if is_bag(bag):
+            return load_bag(bag, topic or None, period=task.period, domain=task.domain)
         if os.path.isfile(text) or text.lower().endswith('.csv'):
             return load_csv(text, period=task.period, domain=task.domain)
         return parse_spec(text, domain=task.domain, period=task.period)
@@ -264,7 +278,7 @@ def main(argv=None) -> int:
     run = runs[main_name]
     summary = {
         'env': args.env, 'trajectory': args.trajectory,
-        'trajectory_kind': 'file' if os.path.isfile(args.trajectory) else 'spec',
+        'trajectory_kind': _trajectory_kind(args.trajectory),
         'method': main_name, 'checkpoint': args.checkpoint,
         'feed_forward': bool(tracker.feed_forward) if tracker else None,
         'lead': args.lead if tracker is not None and tracker.feed_forward else None,
