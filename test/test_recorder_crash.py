@@ -105,7 +105,8 @@ def bag_episodes(bags_dir):
 
 def episodes_written(paths):
     """Per episode of the MCAP files at paths, read as far as they are written (scan_mcap):
-    summary steps, StepFeedback steps, MuscleExcitation steps."""
+    summary steps, StepFeedback steps, MuscleExcitation steps. A message that does not decode
+    (the end of a file being written) is skipped."""
     from mcap_ros2.decoder import DecoderFactory
     from muscle_naf.bag_scan import scan_mcap
     summary, feedback, excitation = {}, collections.defaultdict(set), collections.defaultdict(set)
@@ -117,8 +118,11 @@ def episodes_written(paths):
             rel = channel.topic.rsplit('/', 1)[-1]
             if rel not in ('episode_summary', 'step_feedback', 'excitation'):
                 continue
-            msg = factory.decoder_for(channel.message_encoding,
-                                      scan.schemas[channel.schema_id])(data)
+            try:
+                msg = factory.decoder_for(channel.message_encoding,
+                                          scan.schemas[channel.schema_id])(data)
+            except Exception:  # noqa: BLE001 - bytes still being written: not yet (a wait
+                continue       # condition only; the whole bags are checked after the run)
             if rel == 'episode_summary':
                 summary[int(msg.episode)] = int(msg.steps)
             elif rel == 'step_feedback':
