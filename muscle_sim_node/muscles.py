@@ -25,6 +25,17 @@ Two force-length models, selectable per muscle (``model`` in the layout YAML):
 
 Neither model clamps T at zero: with d_m > 0 a fast-shortening muscle can push, exactly as in
 ArtiSynth (the default d_m is 0). Excitations are clipped to [0, 1] (``validate_excitation``).
+
+Opt-in (OPTIONAL_PARAMS, skeleton models only; the point-mass layouts neither accept nor use
+it): ``activation_damping`` d_a (s/m), a damping that scales with the activation, the
+linearised force-velocity relation of a Hill-type muscle (force F_0 f_V(v) with f_V'(0) ~
+(1 + 1/k_Hill) / v_max, the slope growing with the force F_0 the muscle can develop)::
+
+    T = (elastic) + (d_m + d_a * F_max * (a + p)) * dl/dt,   p = p_f (linear), 0 (thelen2003)
+
+  so the damping grows with the activation as the linear law's stiffness does
+  (F_max (a + p_f) / (l_max - l_0)): their ratio, the rate at which an overdamped muscle
+  relaxes, is then the same at every activation. Default 0: T is exactly the formulas above.
 """
 from __future__ import annotations
 
@@ -51,6 +62,12 @@ PARAM_DEFAULTS = {
     'max_length': 0.20,        # linear: l_max, length of full force (m)
     'optimal_length': 0.10,    # thelen2003: l_opt (m)
     'damping': 0.0,            # d_m (N s/m), both models
+}
+
+#: Opt-in per-muscle parameters (not in PARAM_DEFAULTS: the point-mass layouts refuse them and
+#: physics.py does not implement them; skeleton models accept them), with their defaults.
+OPTIONAL_PARAMS = {
+    'activation_damping': 0.0,  # d_a (s/m): damping d_a F_max (a + p) N s/m (module doc)
 }
 
 
@@ -96,25 +113,35 @@ class MuscleParams:
     max_length: np.ndarray
     optimal_length: np.ndarray
     damping: np.ndarray
+    #: OPTIONAL_PARAMS['activation_damping'] per muscle (s/m); None = all 0
+    activation_damping: np.ndarray | None = None
 
     @classmethod
     def from_dicts(cls, params: list) -> 'MuscleParams':
-        """Build from one mapping per muscle; missing keys take PARAM_DEFAULTS."""
+        """Build from one mapping per muscle; missing keys take PARAM_DEFAULTS (and
+        OPTIONAL_PARAMS)."""
         full = [{**PARAM_DEFAULTS, **p} for p in params]
         for i, p in enumerate(full):
             if p['model'] not in MODELS:
                 raise ValueError(f'muscle {i}: unknown model {p["model"]!r}, expected one of {MODELS}')
+        da = [float(p.get('activation_damping', 0.0)) for p in full]
         return cls(models=tuple(p['model'] for p in full),
                    **{k: _frozen([float(p[k]) for p in full])
-                      for k in PARAM_DEFAULTS if k != 'model'})
+                      for k in PARAM_DEFAULTS if k != 'model'},
+                   activation_damping=_frozen(da) if any(da) else None)
 
     def __len__(self):
         return len(self.models)
 
     def as_dicts(self) -> list:
-        return [{'model': self.models[i],
-                 **{k: float(getattr(self, k)[i]) for k in PARAM_DEFAULTS if k != 'model'}}
-                for i in range(len(self))]
+        """One mapping per muscle (PARAM_DEFAULTS keys; activation_damping only when set)."""
+        out = [{'model': self.models[i],
+                **{k: float(getattr(self, k)[i]) for k in PARAM_DEFAULTS if k != 'model'}}
+               for i in range(len(self))]
+        if self.activation_damping is not None:
+            for d, v in zip(out, self.activation_damping):
+                d['activation_damping'] = float(v)
+        return out
 
 
 class MuscleSet:
@@ -131,7 +158,14 @@ class MuscleSet:
         self.thelen_idx = np.flatnonzero(models == THELEN)
         self.all_linear = len(self.linear_idx) == self.n
         self.damping = np.array(params.damping)
-        self.has_damping = bool(np.any(self.damping != 0.0))
+        #: d_a F_max (N s/m per unit of a + p) and p (p_f, linear; 0, thelen2003) of the
+        #: activation damping; None when it is off (every point-mass layout)
+        self.activation_gain = self.activation_offset = None
+        if params.activation_damping is not None and np.any(params.activation_damping):
+            self.activation_gain = np.array(params.activation_damping) * params.max_force
+            self.activation_offset = np.where(models == LINEAR, params.passive_fraction, 0.0)
+        self.has_activation_damping = self.activation_gain is not None
+        self.has_damping = bool(np.any(self.damping != 0.0)) or self.has_activation_damping
         li = self.linear_idx
         self._fmax_l = np.array(params.max_force[li])
         self._pf = np.array(params.passive_fraction[li])
@@ -164,6 +198,14 @@ class MuscleSet:
             beta[..., ti] = self._fmax_t * self._passive_thelen(x)
         return alpha, beta
 
+    def damping_coefficients(self, a) -> np.ndarray:
+        """The damping (N s/m) of each muscle at activations a: d_m, plus
+        d_a F_max (a + p) with the activation damping (module doc). T = elastic + this dl/dt."""
+        if not self.has_activation_damping:
+            return self.damping
+        return self.damping + self.activation_gain * (np.asarray(a, dtype=np.float64)
+                                                      + self.activation_offset)
+
     def _passive_thelen(self, x):
         return np.where(x > 1.0, np.expm1(self._pe_rate * np.maximum(x - 1.0, 0.0)) / self._pe_den, 0.0)
 
@@ -172,7 +214,7 @@ class MuscleSet:
         alpha, beta = self.static_coefficients(lengths)
         t = alpha * np.asarray(a, dtype=np.float64) + beta
         if lengthening_rate is not None and self.has_damping:
-            t = t + self.damping * np.asarray(lengthening_rate, dtype=np.float64)
+            t = t + self.damping_coefficients(a) * np.asarray(lengthening_rate, dtype=np.float64)
         return t
 
     def tension_and_stiffness(self, lengths, a, lengthening_rate=None):
@@ -199,7 +241,7 @@ class MuscleSet:
             t[ti] = self._fmax_t * (a[ti] * fl + fpe)
             k[ti] = self._fmax_t * (a[ti] * dfl + dfpe) / self._lopt
         if lengthening_rate is not None and self.has_damping:
-            t += self.damping * np.asarray(lengthening_rate, dtype=np.float64)
+            t += self.damping_coefficients(a) * np.asarray(lengthening_rate, dtype=np.float64)
         return t, k
 
     def potential(self, lengths, a) -> np.ndarray:
@@ -260,6 +302,8 @@ class ConstantExcitationKernel:
             self._inv = muscles._inv_range
             self._off = muscles._l0 * muscles._inv_range
         self.a = np.array(a, dtype=np.float64)
+        #: the muscles' damping (N s/m) at these activations (MuscleSet.damping_coefficients)
+        self.damping = muscles.damping_coefficients(self.a)
 
     def __call__(self, lengths):
         """(T_elastic, dT/dl) at these lengths (damping not included)."""

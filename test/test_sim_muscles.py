@@ -17,6 +17,57 @@ def thelen(n=1, **kw):
     return MuscleSet(MuscleParams.from_dicts([dict(model='thelen2003', **kw)] * n))
 
 
+def test_activation_damping_scales_with_activation():
+    # linear: damping d_m + d_a F_max (a + p_f) = 0.5 + 2 * 3 * (0.25 + 0.1) = 2.6 N s/m
+    ms = linear(max_force=3.0, damping=0.5, activation_damping=2.0)
+    assert ms.has_activation_damping and ms.has_damping
+    t = ms.tension(np.array([0.125]), np.array([0.25]), np.array([0.2]))
+    elastic = 3.0 * 0.5 * 0.35
+    assert t[0] == pytest.approx(elastic + 2.6 * 0.2, rel=1e-12)
+    t2, _ = ms.tension_and_stiffness(np.array([0.125]), np.array([0.25]), np.array([0.2]))
+    assert t2[0] == pytest.approx(t[0], rel=1e-12)
+    # the damping grows with the activation like the linear law's stiffness (a + p_f)
+    c = [ms.damping_coefficients(np.array([a]))[0] - 0.5 for a in (0.0, 0.4, 0.9)]
+    k = [ms.tension_and_stiffness(np.array([0.125]), np.array([a]))[1][0] for a in (0.0, 0.4, 0.9)]
+    assert np.array(c) / np.array(k) == pytest.approx([c[0] / k[0]] * 3, rel=1e-12)
+    # thelen2003: no passive share, d_a F_max a
+    mt = thelen(max_force=3.0, activation_damping=2.0)
+    at_rate = mt.tension(np.array([0.11]), np.array([0.25]), np.array([0.2]))
+    assert at_rate[0] - mt.tension(np.array([0.11]), np.array([0.25]))[0] == \
+        pytest.approx(2.0 * 3.0 * 0.25 * 0.2, rel=1e-12)
+    # the kernel the substep loops use carries the same damping
+    kern = ConstantExcitationKernel(ms, np.array([0.25]))
+    assert kern.damping == pytest.approx([2.6])
+
+
+def test_activation_damping_is_opt_in():
+    """Off by default: the same MuscleSet as without the key, dicts and damping unchanged
+    (every point-mass layout and their caches' digests stay as they were)."""
+    plain = MuscleParams.from_dicts([dict(model='linear', damping=0.3)] * 2)
+    zero = MuscleParams.from_dicts([dict(model='linear', damping=0.3, activation_damping=0.0)] * 2)
+    assert plain.activation_damping is None and zero.activation_damping is None
+    assert plain.as_dicts() == zero.as_dicts()
+    assert 'activation_damping' not in plain.as_dicts()[0]
+    ms = MuscleSet(plain)
+    assert not ms.has_activation_damping
+    assert ms.damping_coefficients(np.array([0.7, 0.1])) is ms.damping
+    on = MuscleParams.from_dicts([dict(model='linear', activation_damping=1.5)] * 2)
+    assert on.as_dicts()[0]['activation_damping'] == 1.5
+    assert MuscleParams.from_dicts(on.as_dicts()).as_dicts() == on.as_dicts()
+
+
+def test_point_mass_layouts_refuse_activation_damping(tmp_path):
+    from muscle_sim_node.layout import LayoutError, load_layout
+    import yaml
+    from muscle_sim_node.layout import resolve_layout_path
+    data = yaml.safe_load(open(resolve_layout_path('point2d_6')))
+    data.setdefault('muscle', {})['activation_damping'] = 1.0
+    path = tmp_path / 'pm.yaml'
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(LayoutError, match='activation_damping'):
+        load_layout(str(path))
+
+
 @pytest.mark.parametrize('length, a, expected', [
     (0.10, 0.5, 1.0 * (0.05 / 0.15) * 0.6),     # mid-range: F_max r (a + p_f)
     (0.10, 0.0, 1.0 * (0.05 / 0.15) * 0.1),     # passive only

@@ -185,3 +185,73 @@ def test_activation_dynamics_option():
     act = env.task.world.activation
     assert np.all((act > 0.5) & (act < 1.0))                      # 20 ms of a 5-20 ms rise
     env.close()
+
+
+# --- muscle damping: the activation-dependent term (muscles.py activation_damping) ------------
+def _with_law(**law):
+    """arm2d_6 with its muscle_defaults changed (the rest of the file as shipped)."""
+    from muscle_sim_node.skeleton.model import model_from_dict
+    raw = load_model('arm2d_6').raw
+    return model_from_dict({**raw, 'muscle_defaults': {**raw['muscle_defaults'], **law}})
+
+
+def test_arm2d_6_uses_the_activation_damping():
+    m = load_model('arm2d_6')
+    assert m.muscles.activation_damping == pytest.approx([3.0] * 6)
+    assert m.muscles.damping == pytest.approx([100.0] * 6)
+    with pytest.raises(ValueError, match='activation_damping'):
+        _with_law(activation_damping=-1.0)
+
+
+def test_joint_torques_use_the_activation_damping():
+    """The substep's joint torques are r^T T with T = elastic + (d_m + d_a F_max (a + p_f))
+    dL/dt: against the muscle law evaluated by hand, and different from d_m alone."""
+    world = SkeletonWorld(load_model('arm2d_6'))
+    try:
+        from muscle_sim_node.muscles import ConstantExcitationKernel
+        ms = world.muscles
+        q, qd = np.array([0.6, 1.2]), np.array([0.8, -1.1])
+        a = np.array([0.9, 0.1, 0.5, 0.0, 0.3, 0.7])
+        length, _, r, _, _ = world.paths.evaluate(q)
+        rate = -(r @ qd)                                       # dL/dt = -r qd
+        f = ms.params.max_force
+        c = 100.0 + 3.0 * f * (a + 0.05)
+        alpha, beta = ms.static_coefficients(length)
+        expected = r.T @ (alpha * a + beta + c * rate)
+        tau = world._torques(q, qd, ConstantExcitationKernel(ms, a))
+        assert tau == pytest.approx(expected, rel=1e-9, abs=1e-9)
+        plain = r.T @ (alpha * a + beta + 100.0 * rate)
+        assert np.max(np.abs(tau - plain)) > 0.5                # N m: the term matters
+        world.reset_state(q, qd)
+        world.set_excitation(a)
+        assert world.muscle_forces() == pytest.approx(alpha * a + beta + c * rate, rel=1e-9)
+    finally:
+        world.close()
+
+
+def _motion_in_the_last_second(model, excitations):
+    """mm the hand moves in the last 1 s of an episode's held excitation, per excitation."""
+    env = ArmEnv(model)
+    out = []
+    try:
+        last = int(round(1.0 / model.control_period))
+        for u in excitations:
+            env.reset(seed=0)
+            path = [env.step(u)[4]['hand'] for _ in range(model.max_episode_steps)]
+            path = np.asarray(path[-last:])
+            out.append(np.max(np.linalg.norm(path - path[-1], axis=1)) * 1e3)
+    finally:
+        env.close()
+    return np.asarray(out)
+
+
+def test_activation_damping_settles_held_excitations():
+    """The reason for the term: the constant damping this model had (600 N s/m, no
+    activation term) leaves some held random excitations creeping after 4 s; the shipped
+    law settles more of them, and moves less in the last second at the median."""
+    excitations = np.random.default_rng(0).uniform(0, 1, (12, 6)).astype(np.float32)
+    shipped = _motion_in_the_last_second(load_model('arm2d_6'), excitations)
+    constant = _motion_in_the_last_second(_with_law(damping=600.0, activation_damping=0.0),
+                                          excitations)
+    assert np.sum(shipped < 0.1) > np.sum(constant < 0.1)
+    assert np.median(shipped) < np.median(constant)

@@ -37,12 +37,18 @@
 # rounded to 0.1 mm), so tension rises with stretch everywhere: a held excitation pulls the
 # arm to an equilibrium posture (the one the static-optimisation baseline aims for), stable
 # (joint stiffness sum_i k_i r_i r_i^T, positive: constant moment arms add no geometric term).
-# Passive fraction 0.05. Muscle damping d_m = 600 N s/m: a linear stand-in for the
-# force-velocity relation of Li & Todorov's muscles (the project's laws have none); with
-# r = 1.5-2 cm it adds 0.14-0.24 N m s/rad per muscle, 0.855 N m s/rad at each joint (plus
-# the 0.05 of joint damping). Chosen from 200-1200 N s/m for the fastest settling
-# of held random excitations (docs/SKELETON.md): less leaves them oscillating, more makes
-# the weakly excited ones creep.
+# Passive fraction 0.05. Muscle damping: the linear law has no force-velocity relation, so
+# its linearisation is added (muscles.py, activation_damping): T += (d_m + d_a F_max (a + p_f))
+# dL/dt. d_a = 3 s/m is the slope of Hill's relation at zero speed per unit of isometric
+# force, (1 + 1/k) / v_max with k = 0.25 and v_max = 10 optimal lengths/s (Zajac 1989),
+# l_opt ~ 0.15 m: 5 / 1.5 m/s = 3.3 s/m, rounded. It scales with the activation as the
+# linear law's stiffness F_max (a + p_f) / (l_max - l_0) does, so strongly and weakly
+# excited arms relax at comparable rates; with a constant d_m alone (the best of 200-1200
+# N s/m: 600) no value settles every held excitation within an episode: weakly excited
+# arms creep, strongly excited ones ring (docs/SKELETON.md, "Held excitations"). d_m = 100
+# N s/m is kept as the passive tissues' viscosity (0.04 N m s/rad per muscle at r = 2 cm):
+# at near-zero activation the activation term alone leaves the arm underdamped. Chosen from
+# d_m 0-400, d_a 0.5-4 by bench/bench_arm_constant.py.
 #
 # Start posture (every episode, with zero velocity and zero excitation): 'rest', the posture
 # where the passive forces balance (computed at load: shoulder 0.714 rad, elbow 1.697 rad, the
@@ -86,7 +92,8 @@ joints:
     axis: [0.0, -1.0, 0.0]
     limits: [0.0, 2.6]
     damping: 0.05
-muscle_defaults: {model: linear, passive_fraction: 0.05, damping: 600.0}
+muscle_defaults: {model: linear, passive_fraction: 0.05, damping: 100.0,
+                  activation_damping: 3.0}
 muscles:
   - name: shoulder_flexor          # pectoralis major / anterior deltoid
     max_force: 572.0

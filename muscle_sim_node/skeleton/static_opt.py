@@ -17,10 +17,9 @@
    segments), its tension times dr/dq is a 'geometric' stiffness of either sign that can make
    the minimum-effort equilibrium unstable or barely stable. arm2d_6's moment arms are
    constant (wrapping cylinders), so its plain minimum is stable, but soft (smallest
-   stiffness eigenvalue ~0.27 N m/rad in the workspace): against the muscle damping the arm
-   creeps to the target for over 10 s, and a held baseline excitation reaches 5 mm within
-   the 4 s episode only ~3 times in 4 with kappa = 1, every time with kappa = 2
-   (docs/SKELETON.md has the figures).
+   stiffness eigenvalue ~0.27 N m/rad in the workspace): the arm takes ~10 s to get within
+   0.5 mm of it; with kappa = 2 it is on the target to 1 um after 10 s (docs/SKELETON.md has
+   the figures).
    K is affine in a (tension is, and so is its length derivative: T = alpha a + beta), so
    K(a) = K_0 + sum_i a_i K_i (central differences in q, exact for that affine form up to
    rounding): the constraint lambda_min(K(a)) >= kappa (gradient v^T K_i v) asks for the

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from ..muscles import LINEAR, MODELS, PARAM_DEFAULTS, MuscleParams, _frozen
+from ..muscles import LINEAR, MODELS, OPTIONAL_PARAMS, PARAM_DEFAULTS, MuscleParams, _frozen
 from .model import (BODY_KEYS, GRAVITY, JOINT_KEYS, MIN_SEGMENT, MUSCLE_KEYS, NAME_RE, REQUIRED,
                     SHAPES, TOP_KEYS, WORLD, WORLD_ALIASES, Body, Joint, Model, ModelError,
                     MusclePath)
@@ -107,16 +107,21 @@ def _shape(chk, name, value):
     return out
 
 
+#: the muscle-law keys a skeleton model accepts: muscles.PARAM_DEFAULTS and the opt-in
+#: muscles.OPTIONAL_PARAMS (activation_damping), which the point-mass layouts refuse
+LAW_KEYS = {**PARAM_DEFAULTS, **OPTIONAL_PARAMS}
+
+
 def _muscle_params(chk, name, value):
     out = {}
     for k, v in value.items():
-        if k not in PARAM_DEFAULTS:
+        if k not in LAW_KEYS:
             continue
         if k == 'model':
             if v not in MODELS:
                 chk.fail(f'{name}.model', f'unknown model {v!r} (one of {list(MODELS)})')
             out[k] = v
-        elif k in ('damping', 'passive_fraction'):
+        elif k in ('damping', 'passive_fraction', 'activation_damping'):
             out[k] = chk.number(f'{name}.{k}', v, nonneg=True)
         else:
             out[k] = chk.number(f'{name}.{k}', v, positive=True)
@@ -228,12 +233,12 @@ def model_from_dict(data: dict, source: str = '<dict>', default_name: str = 'cus
 
     # muscles
     defaults = data.get('muscle_defaults') or {}
-    chk.mapping('muscle_defaults', defaults, PARAM_DEFAULTS)
+    chk.mapping('muscle_defaults', defaults, LAW_KEYS)
     defaults = _muscle_params(chk, 'muscle_defaults', defaults)
     names, paths, params = [], [], []
     for i, m in enumerate(chk.seq('muscles', data['muscles'])):
         where = f'muscles[{i}]'
-        chk.mapping(where, m, MUSCLE_KEYS, required=('name', 'path'))
+        chk.mapping(where, m, MUSCLE_KEYS | set(OPTIONAL_PARAMS), required=('name', 'path'))
         mname = chk.ident(f'{where}.name', m['name'])
         if mname in names:
             chk.fail(f'{where}.name', f'{mname!r} is already used')

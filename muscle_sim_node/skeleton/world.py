@@ -5,7 +5,8 @@ Per substep: the joint positions and velocities (one getJointStates call) give, 
 numpy kinematics (kinematics.py, exact), the paths' nodes (attachment and via points, wrap
 tangent points) and dL/dq (paths.py); the muscle law of muscles.py (ConstantExcitationKernel:
 MuscleSet's formulas with the activation folded in) at the paths' lengths, plus the muscle
-damping d_m dL/dt (dL/dt = dL/dq qd), gives the tensions T; the joint torques -dL/dq^T T =
+damping c dL/dt (dL/dt = dL/dq qd; c = d_m + d_a F_max (a + p_f), the kernel's damping at the
+activation: MuscleSet.damping_coefficients), gives the tensions T; the joint torques -dL/dq^T T =
 r^T T -- the generalised force of the forces the paths exert at their nodes (applied_forces();
 tested to do that virtual work) -- go to setJointMotorControlArray(TORQUE_CONTROL) (the
 velocity motors are off); then stepSimulation (Bullet's Featherstone multibody, semi-implicit
@@ -22,8 +23,10 @@ joint torques the energy of an undamped arm stays within 3e-4 J of its start. Th
 instead of one per node.
 
 Forces are explicit; the substep is the model's (an accuracy and stability choice: for arm2d_6
-at full excitation the fastest mode is ~25 rad/s and the fastest damping rate ~68 /s over the
-joint limits, so omega h ~ 0.12 and h c / I ~ 0.34 at h = 5 ms).
+at full excitation the fastest mode is ~25 rad/s and the fastest damping rate (max eigenvalue
+of M^-1 C, with its activation-dependent muscle damping) ~167 /s over the joint limits, so
+omega h ~ 0.12 and h c / I ~ 0.84 at h = 5 ms: below 1, an explicit substep does not reverse
+the damped velocity).
 
 Activation dynamics (model key activation_dynamics): the held excitation drives the activations
 through activation.ActivationDynamics, integrated exactly over each substep before its force;
@@ -165,26 +168,27 @@ class SkeletonWorld:
     def _forces(self, q, qd, kernel, frames=None):
         """(body-point forces (K, 3) N, their world positions (K, 3)) at state (q, qd): the
         muscle law through `kernel` (elastic tension at the activation) plus muscle damping
-        d_m dL/dt, distributed along the paths (paths.py)."""
+        c dL/dt (c: kernel.damping), distributed along the paths (paths.py)."""
         paths = self.paths
         fr = self.kin.frames(q) if frames is None else frames
         length, u, pts, kin_pts = paths.state(fr)
         t = kernel(length)[0]
         if self.muscles.has_damping:
-            t = t + self.muscles.damping * paths.rates(fr, u, kin_pts, qd)
+            t = t + kernel.damping * paths.rates(fr, u, kin_pts, qd)
         return paths.D @ (t[paths.seg_muscle][:, None] * u), pts[paths.on_body]
 
     def _torques(self, q, qd, kernel):
         """The muscles' joint torques (nq,) N m at state (q, qd): -dL/dq^T T = r^T T, the
         generalised force of the point forces (their virtual work; tested), with T the
-        muscle law through `kernel` plus muscle damping d_m dL/dt, dL/dt = dL/dq qd."""
+        muscle law through `kernel` plus muscle damping c dL/dt (c: kernel.damping),
+        dL/dt = dL/dq qd."""
         paths = self.paths
         fr = self.kin.frames(q)
         length, u, _, kin_pts = paths.state(fr)
         g = paths.dldq(fr, u, kin_pts)
         t = kernel(length)[0]
         if self.muscles.has_damping:
-            t = t + self.muscles.damping * (g @ qd)
+            t = t + kernel.damping * (g @ qd)
         return -(t @ g)
 
     def _onto_limits(self, states):
