@@ -4,6 +4,7 @@
     .venv/bin/python bench/bench_naf_paper.py --algo naf --env point2d_6 --steps 100000
     .venv/bin/python bench/bench_naf_paper.py --algo sac --env point2d_6 --steps 20000
     .venv/bin/python bench/bench_naf_paper.py --algo td3 --env point2d_6 --steps 20000
+    .venv/bin/python bench/bench_naf_paper.py --algo sac_her --env point2d_6 --steps 20000
     .venv/bin/python bench/bench_naf_paper.py --algo static --env point2d_6
     .venv/bin/python bench/bench_naf_paper.py --algo random --env point2d_6
     # the table of everything in runs/bench_results/
@@ -11,14 +12,15 @@
 
 NAF uses config/agent.yaml (one hyper-parameter set for all envs; ``--set`` to deviate, which
 is then recorded). SAC/TD3 are Stable-Baselines3 defaults (MlpPolicy, one gradient step per
-env step; SB3 is a pinned test dependency in requirements.txt). Every ``--eval-every`` steps a
-quick evaluation (``--quick-episodes``, noise off, the env's own d_thres) gives the RMSE curve
+env step; SB3 is a pinned test dependency in requirements.txt); sac_her/td3_her add SB3's
+HerReplayBuffer on muscle_sim_node.goal_env.MuscleGoalEnv (run_sb3_her). Every
+``--eval-every`` steps a quick evaluation (``--quick-episodes``, noise off, the env's own d_thres) gives the RMSE curve
 and "env steps to reach the paper's figure"; the final evaluation uses ``--eval-episodes``
 (500) episodes with the same seeds for every algorithm. Distances are reported in mm.
 
 --env takes what naf_agent_node.train takes (envutil.make_env): an env id, a layout YAML path or
 a layout name on $MUSCLE_NAF_LAYOUT_PATH (a muscle layout env: distances are in metres). A bad
-env, or SAC/TD3 without Stable-Baselines3 installed: one line on stderr, exit code 2.
+env, or an SB3 algorithm without Stable-Baselines3 installed: one line on stderr, exit code 2.
 """
 from __future__ import annotations
 
@@ -50,17 +52,49 @@ def _eval(env, policy, episodes):
     return out
 
 
+def _learn_and_evaluate(args, model, eval_env, policy) -> dict:
+    """model.learn(args.steps) with a quick evaluation of `policy` every args.eval_every steps
+    (its time left out of the training wall), then the final one: the SB3 rows' common part."""
+    import stable_baselines3 as sb3
+    from stable_baselines3.common.callbacks import BaseCallback
+    curve = []
+    state = {'train_wall': 0.0, 't0': None}
+
+    class Cb(BaseCallback):
+        def _on_step(self):
+            if self.num_timesteps % args.eval_every == 0 and self.num_timesteps < args.steps:
+                state['train_wall'] += time.perf_counter() - state['t0']
+                q = _eval(eval_env, policy, args.quick_episodes)
+                curve.append({'steps': self.num_timesteps, 'train_wall_s': state['train_wall'],
+                              'rmse_mm': q['rmse'], 'success_rate': q['success_rate']})
+                print(json.dumps(curve[-1]), flush=True)
+                state['t0'] = time.perf_counter()
+            return True
+
+    state['t0'] = time.perf_counter()
+    model.learn(total_timesteps=args.steps, callback=Cb())
+    state['train_wall'] += time.perf_counter() - state['t0']
+    final = _eval(eval_env, policy, args.eval_episodes)
+    curve.append({'steps': args.steps, 'train_wall_s': state['train_wall'],
+                  'rmse_mm': final['rmse'], 'success_rate': final['success_rate']})
+    return {'sb3_version': sb3.__version__, 'curve': curve, 'final': final,
+            'train_wall_s': state['train_wall'],
+            'train_steps_per_s': args.steps / max(state['train_wall'], 1e-9)}
+
+
 def run_naf(args, env, eval_env):
     import torch
     from naf_agent_node.agent import NAFAgent
     from naf_agent_node.config import load_agent_config
-    from naf_agent_node.envutil import make_curriculum_env
+    from naf_agent_node.envutil import make_agent_env, make_curriculum_env
     from naf_agent_node.evaluation import agent_policy
     from naf_agent_node.train import Trainer
     cfg = load_agent_config(args.config, args.set)
     torch.set_num_threads(cfg.num_threads)
-    if cfg.curriculum:
-        env = make_curriculum_env(args.env)
+    if cfg.curriculum or cfg.out_of_domain_share:   # the trainer's training env (train.py)
+        env.close()
+        env = make_curriculum_env(args.env, cfg) if cfg.curriculum else \
+            make_agent_env(args.env, cfg, training=True)
     agent = NAFAgent.for_env(eval_env, cfg, seed=args.seed)
     run_dir = pathlib.Path(args.run_dir) if args.run_dir else None
     if run_dir:
@@ -91,7 +125,6 @@ def run_sb3(args, env, eval_env):
     import torch
     torch.set_num_threads(1)
     import stable_baselines3 as sb3
-    from stable_baselines3.common.callbacks import BaseCallback
     algo = {'sac': sb3.SAC, 'td3': sb3.TD3}[args.algo]
     kw = {}
     if args.algo == 'td3':
@@ -106,34 +139,92 @@ def run_sb3(args, env, eval_env):
     centre, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
     train_env = gym.wrappers.RescaleObservation(env, -1.0, 1.0)
     model = algo('MlpPolicy', train_env, seed=args.seed, verbose=0, device='cpu', **kw)
-    curve = []
-    state = {'train_wall': 0.0, 't0': None}
 
     def policy(obs):
         return model.predict((np.asarray(obs) - centre) / half, deterministic=True)[0]
 
-    class Cb(BaseCallback):
-        def _on_step(self):
-            if self.num_timesteps % args.eval_every == 0 and self.num_timesteps < args.steps:
-                state['train_wall'] += time.perf_counter() - state['t0']
-                q = _eval(eval_env, policy, args.quick_episodes)
-                curve.append({'steps': self.num_timesteps, 'train_wall_s': state['train_wall'],
-                              'rmse_mm': q['rmse'], 'success_rate': q['success_rate']})
-                print(json.dumps(curve[-1]), flush=True)
-                state['t0'] = time.perf_counter()
-            return True
-
-    state['t0'] = time.perf_counter()
-    model.learn(total_timesteps=args.steps, callback=Cb())
-    state['train_wall'] += time.perf_counter() - state['t0']
-    final = _eval(eval_env, policy, args.eval_episodes)
-    curve.append({'steps': args.steps, 'train_wall_s': state['train_wall'],
-                  'rmse_mm': final['rmse'], 'success_rate': final['success_rate']})
-    return {'sb3_version': sb3.__version__, 'curve': curve, 'final': final,
-            'train_wall_s': state['train_wall'],
-            'train_steps_per_s': args.steps / max(state['train_wall'], 1e-9),
+    return {**_learn_and_evaluate(args, model, eval_env, policy),
             'hyper_parameters': 'SB3 defaults, observations rescaled to [-1, 1]'
             + (', N(0, 0.1) action noise' if args.algo == 'td3' else '')}
+
+
+def _goal_extractor(keys):
+    """SB3 features extractor that feeds the policy and critics only ``keys`` of the Dict
+    observation (concatenated): ('desired_goal',) gives NAF's input, the target alone."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    class GoalKeysExtractor(BaseFeaturesExtractor):
+        def __init__(self, observation_space: gym.spaces.Dict):
+            super().__init__(observation_space,
+                             sum(int(np.prod(observation_space[k].shape)) for k in keys))
+
+        def forward(self, observations):
+            return torch.cat([torch.flatten(observations[k], 1) for k in keys], dim=1)
+    return GoalKeysExtractor
+
+
+def _lean_her_buffer():
+    """HerReplayBuffer keeping, of each step's info, only what MuscleGoalEnv.compute_reward
+    reads (and SB3's timeout flag): its copy_info_dict deep-copies the infos of every relabelled
+    sample, a third of the update's time with the env's full info."""
+    from stable_baselines3 import HerReplayBuffer
+    from muscle_sim_node.goal_env import PREVIOUS_POINT_MASS
+    keep = ('step', PREVIOUS_POINT_MASS, 'TimeLimit.truncated')
+
+    class LeanHerReplayBuffer(HerReplayBuffer):
+        def add(self, obs, next_obs, action, reward, done, infos):
+            infos = [{k: i[k] for k in keep if k in i} for i in infos]
+            super().add(obs, next_obs, action, reward, done, infos)
+    return LeanHerReplayBuffer
+
+
+HER_INPUTS = {'goal': ('desired_goal',), 'closed_loop': ('observation', 'desired_goal')}
+
+
+def run_sb3_her(args, env, eval_env):
+    """SAC / TD3 with SB3's HerReplayBuffer on muscle_sim_node.goal_env.MuscleGoalEnv
+    (normalize=True: observation and goals through the observation box to [-1, 1]); otherwise
+    the settings of run_sb3. n_sampled_goal=5: 5/6 of each batch relabelled ('future',
+    inclusive of the step's own end position), as NAF stores 5 relabelled copies ('final' + 4
+    'future') per real step. --her-input goal (default): policy and critics see the target
+    only, as NAF does; closed_loop: also the point-mass position."""
+    import torch
+    torch.set_num_threads(1)
+    import stable_baselines3 as sb3
+    from muscle_sim_node.goal_env import MuscleGoalEnv
+    base_algo = args.algo[:-len('_her')]
+    algo = {'sac': sb3.SAC, 'td3': sb3.TD3}[base_algo]
+    kw = {}
+    if base_algo == 'td3':
+        from stable_baselines3.common.noise import NormalActionNoise
+        n = env.action_space.shape[0]
+        kw['action_noise'] = NormalActionNoise(np.zeros(n), 0.1 * np.ones(n))
+    keys = HER_INPUTS[args.her_input]
+    train_env = MuscleGoalEnv(env, normalize=True)
+    # HER samples finished episodes only: learning starts after the longest episode (SB3's
+    # default 100 < max_episode_steps = 200 would fail on its first sample)
+    kw['learning_starts'] = max(100, int(eval_env.unwrapped.layout.max_episode_steps))
+    model = algo('MultiInputPolicy', train_env, seed=args.seed, verbose=0, device='cpu',
+                 replay_buffer_class=_lean_her_buffer(),
+                 replay_buffer_kwargs={'n_sampled_goal': args.her_goals,
+                                       'goal_selection_strategy': 'future',
+                                       'copy_info_dict': True},
+                 policy_kwargs={'features_extractor_class': _goal_extractor(keys)}, **kw)
+    world = eval_env.unwrapped.task.world
+
+    def policy(obs):     # the eval env's observation is the target; P read from its world
+        p = train_env.from_env(world.position)
+        o = {'observation': p[None], 'achieved_goal': p[None],
+             'desired_goal': train_env.from_env(np.asarray(obs, dtype=np.float64))[None]}
+        return model.predict(o, deterministic=True)[0][0]
+
+    return {**_learn_and_evaluate(args, model, eval_env, policy),
+            'her': {'n_sampled_goal': args.her_goals, 'goal_selection_strategy': 'future',
+                    'policy_input': list(keys)},
+            'hyper_parameters': 'SB3 defaults, HerReplayBuffer, observation and goals '
+            'rescaled to [-1, 1]' + (', N(0, 0.1) action noise' if base_algo == 'td3' else '')}
 
 
 def run_static(args, env, eval_env):
@@ -193,7 +284,8 @@ def fail(message: str):
 
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument('--algo', choices=['naf', 'sac', 'td3', 'static', 'random'])
+    p.add_argument('--algo', choices=['naf', 'sac', 'td3', 'sac_her', 'td3_her', 'static',
+                                      'random'])
     p.add_argument('--env', default='point2d_6')
     p.add_argument('--steps', type=int, default=100_000)
     p.add_argument('--seed', type=int, default=0)
@@ -202,6 +294,10 @@ def main():
     p.add_argument('--eval-every', type=int, default=10_000)
     p.add_argument('--quick-episodes', type=int, default=100)
     p.add_argument('--eval-episodes', type=int, default=500)
+    p.add_argument('--her-goals', type=int, default=5,
+                   help='sac_her/td3_her: HerReplayBuffer n_sampled_goal')
+    p.add_argument('--her-input', choices=sorted(HER_INPUTS), default='goal',
+                   help='sac_her/td3_her: what policy and critics see (goal: the target only)')
     p.add_argument('--run-dir', default=None)
     p.add_argument('--tag', default='')
     p.add_argument('--out', default=None)
@@ -212,7 +308,7 @@ def main():
         return
     if args.algo is None:
         p.error('--algo is required (or --report)')
-    if args.algo in ('sac', 'td3'):
+    if args.algo in ('sac', 'td3', 'sac_her', 'td3_her'):
         try:
             import stable_baselines3  # noqa: F401
         except ImportError:
@@ -227,10 +323,11 @@ def main():
              f'in mm)')
     label = env_label(eval_env, args.env)
     t = time.perf_counter()
-    res = {'naf': run_naf, 'sac': run_sb3, 'td3': run_sb3, 'static': run_static,
+    res = {'naf': run_naf, 'sac': run_sb3, 'td3': run_sb3, 'sac_her': run_sb3_her,
+           'td3_her': run_sb3_her, 'static': run_static,
            'random': run_random}[args.algo](args, env, eval_env)
     res.update({'env': args.env, 'algo': args.algo, 'seed': args.seed, 'tag': args.tag,
-                'steps': args.steps if args.algo in ('naf', 'sac', 'td3') else 0,
+                'steps': args.steps if args.algo not in ('static', 'random') else 0,
                 'paper_rmse_mm': PAPER_RMSE_MM.get(args.env), 'total_wall_s': time.perf_counter() - t,
                 'command': ' '.join(sys.argv)})
     if 'curve' in res:

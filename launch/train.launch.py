@@ -26,7 +26,8 @@ from muscle_naf.bringup import BringupError, check_options
 _D = stack.StackOptions()
 ARGUMENTS = {  # launch argument: (default, description); `set` fills StackOptions.overrides
     'mode': (_D.mode, 'agent mode: train, evaluate or act'),
-    'env': (_D.env, 'environment id (<layout>_track: trajectory tracking) or sim params file'),
+    'env': (_D.env, 'environment id (<layout>_track: trajectory tracking), layout YAML path '
+                    'or name, skeleton model name (arm2d_6) or YAML path, or sim params file'),
     'steps': (str(_D.steps), 'train: environment steps'),
     'train_steps': ('', 'alias of steps (wins when given)'),
     'eval_episodes': (str(_D.eval_episodes), 'evaluation episodes (after training)'),

@@ -13,6 +13,11 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/StepFeedback.msg"
   "msg/EpisodeSummary.msg"
   "msg/MuscleLayout.msg"
+  "msg/SkeletonBody.msg"
+  "msg/SkeletonJoint.msg"
+  "msg/SkeletonPathPoint.msg"
+  "msg/SkeletonMuscle.msg"
+  "msg/SkeletonModel.msg"
   "srv/ResetEpisode.srv"
   "action/TrackTrajectory.action"
   DEPENDENCIES std_msgs geometry_msgs nav_msgs action_msgs

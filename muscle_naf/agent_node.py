@@ -36,7 +36,6 @@ from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS,
                                    ThrottledCounter, declare, from_point, on_parameter_change,
                                    run_node)
 from muscle_naf_msgs.msg import EpisodeSummary, MuscleExcitation, MuscleLayout, StepFeedback
-from muscle_sim_node.layout import observation_box
 from muscle_sim_node.task import hindsight_observation
 from naf_agent_node.agent import NAFAgent
 from naf_agent_node.checkpoints import PREVIOUS, CheckpointError, load_with_fallback, rotate
@@ -226,11 +225,14 @@ class NafAgentNode(Node):
         anchors = np.array([from_point(p) for p in msg.anchors], dtype=np.float64).reshape(-1, 3)
         n = len(msg.muscle_names)
         threshold = float(msg.success_threshold)
+        box = (from_point(msg.observation_min), from_point(msg.observation_max))
         if not n or len(anchors) != n or msg.dimension not in (2, 3) or \
-                not np.all(np.isfinite(anchors)) or not 0.0 < threshold <= 1.0:
+                not np.all(np.isfinite(anchors)) or not 0.0 < threshold <= 1.0 or \
+                not (np.all(np.isfinite(box)) and np.all(box[0] < box[1])):
             self.refused.add('refused_layout_malformed',
                              f'{where}: {n} names, {len(anchors)} anchors, dimension '
-                             f'{msg.dimension}, success_threshold {threshold}')
+                             f'{msg.dimension}, success_threshold {threshold}, observation box '
+                             f'{box[0].tolist()}..{box[1].tolist()}')
             return
         if self.agent is not None and self.agent.act_dim != n:
             self.refused.add('refused_layout_muscles',
@@ -244,9 +246,10 @@ class NafAgentNode(Node):
                              f'{where}: {obs_dim} observation values, the agent has '
                              f'{self.agent.obs_dim}')
             return
-        # the same observation box as the Gymnasium env (muscle_sim_node.layout), so a fresh
-        # agent scales targets exactly as the in-process trainer does
-        s.layout, s.digest, s.obs_box = msg, digest, observation_box(anchors, msg.dimension)
+        # the simulator's own observation box (its Gymnasium env's), so a fresh agent scales
+        # targets exactly as the in-process trainer does
+        s.layout, s.digest = msg, digest
+        s.obs_box = (box[0].astype(np.float32), box[1].astype(np.float32))
         s.tracking = tracking
         if tracking is not None:
             s.obs_box = (tracking.observation.low, tracking.observation.high)
@@ -358,7 +361,9 @@ class NafAgentNode(Node):
     def publish_excitation(self, s: Link, fb: StepFeedback, action):
         msg = MuscleExcitation(episode=fb.episode, step=fb.step, excitation=action.tolist(),
                                controller=self.controller_id,
-                               success_threshold=self.threshold_request(s))
+                               success_threshold=self.threshold_request(s),
+                               out_of_domain_share=self.agent.config.out_of_domain_share
+                               if self.driver.learning else 0.0)
         msg.header.frame_id = FRAME_ID
         msg.header.stamp = self.get_clock().now().to_msg()
         s.publisher.publish(msg)

@@ -21,8 +21,16 @@ STACK_TOPICS = {
     'muscle_layout': 'muscle_naf_msgs/msg/MuscleLayout',
     'muscle_markers': 'visualization_msgs/msg/MarkerArray',
 }
+# Published only by a simulator running a skeleton model (docs/SKELETON.md, section ROS). In the
+# recorder's default topics too, but subscribed once they appear in the ROS graph, so that a
+# point-mass run's recorder has exactly the subscriptions of STACK_TOPICS.
+SKELETON_TOPICS = {
+    'joint_states': 'sensor_msgs/msg/JointState',
+    'robot_description': 'std_msgs/msg/String',
+    'skeleton_model': 'muscle_naf_msgs/msg/SkeletonModel',
+}
 # Topics published with TRANSIENT_LOCAL durability (latched) by the stack.
-LATCHED_TOPICS = {'muscle_layout'}
+LATCHED_TOPICS = {'muscle_layout', 'robot_description', 'skeleton_model'}
 
 CUSTOM_PACKAGE = 'muscle_naf_msgs'
 # rosbag2 metadata version: 8 is what Jazzy's rosbag2 writes and reads (version 9 stores
@@ -86,7 +94,8 @@ def header_stamp(type_name: str, data: bytes, header_first=frozenset()):
 HEADER_FIRST = {
     'geometry_msgs/msg/PoseStamped', 'muscle_naf_msgs/msg/MuscleLayout',
     'muscle_naf_msgs/msg/StepFeedback', 'muscle_naf_msgs/msg/MuscleExcitation',
-    'muscle_naf_msgs/msg/EpisodeSummary',
+    'muscle_naf_msgs/msg/EpisodeSummary', 'muscle_naf_msgs/msg/SkeletonModel',
+    'sensor_msgs/msg/JointState',
 }
 
 

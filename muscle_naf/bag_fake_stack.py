@@ -148,7 +148,8 @@ def main(argv=None) -> int:
                           muscle_models=['linear_axial'] * m, max_force=[10.0] * m,
                           success_threshold=0.01, mass=1.0, control_period=0.1,
                           max_episode_steps=steps, domain_min=pt((-0.5, 0.0, -0.5)),
-                          domain_max=pt((0.5, 0.0, 0.5)))
+                          domain_max=pt((0.5, 0.0, 0.5)), observation_min=pt((-1.0, -1.0, -1.0)),
+                          observation_max=pt((1.0, 1.0, 1.0)))
     layout.header.stamp, layout.header.frame_id = stamp, 'world'
     publish('muscle_layout', layout, ns)
 

@@ -47,17 +47,30 @@ class BringupError(Exception):
     """A problem found before any node started (one line; exit code 2)."""
 
 
+def load_sim_env(env: str, **overrides):
+    """The layout, or the skeleton model (stack.skeleton_source), that muscle_sim_node loads
+    for its `env` parameter; raises LayoutError / ModelError (one line naming file and field)."""
+    from muscle_sim_node.layout import load_layout
+    model = stack.skeleton_source(env)
+    if model is not None:
+        from muscle_sim_node.skeleton.model import load_model
+        return load_model(model, **overrides)
+    return load_layout(env, **overrides)
+
+
 def check_sim_source(env: str):
-    """The simulators' layout for --env (what muscle_sim_node will load), checked."""
-    from muscle_sim_node.layout import LayoutError, load_layout
+    """The simulators' layout (or skeleton model) for --env (what muscle_sim_node will load),
+    checked."""
+    from muscle_sim_node.layout import LayoutError
+    from muscle_sim_node.skeleton.model import ModelError
     params, extra = stack.sim_source(env)
     if params:
         if not pathlib.Path(params).is_file():
             raise BringupError(f'{params}: no such file (a layout or a sim params file)')
         return params, check_sim_params(pathlib.Path(params))
     try:
-        return '', load_layout(stack.tracking_source(extra['env'])[1])
-    except LayoutError as err:
+        return '', load_sim_env(stack.tracking_source(extra['env'])[1])
+    except (LayoutError, ModelError) as err:
         raise BringupError(str(err)) from None
     except (TypeError, ValueError) as err:
         raise BringupError(f'env {env!r}: {err}') from None
@@ -69,7 +82,8 @@ SIM_OVERRIDES = ('control_period', 'max_episode_steps', 'success_threshold')
 def check_sim_params(path: pathlib.Path):
     """The sim params file parses and its layout loads (what muscle_sim_node will do)."""
     import yaml
-    from muscle_sim_node.layout import LayoutError, load_layout
+    from muscle_sim_node.layout import LayoutError
+    from muscle_sim_node.skeleton.model import ModelError
     try:
         data = yaml.safe_load(path.read_text())
     except (OSError, yaml.YAMLError) as err:
@@ -92,8 +106,8 @@ def check_sim_params(path: pathlib.Path):
         if value > 0:
             overrides[key] = value
     try:
-        return load_layout(env, **overrides)
-    except LayoutError as err:
+        return load_sim_env(env, **overrides)
+    except (LayoutError, ModelError) as err:
         raise BringupError(f'{path}: {err}') from None
     except (TypeError, ValueError) as err:
         raise BringupError(f'{path}: layout {env!r}: {err}') from None
@@ -210,7 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog='muscle_naf_bringup', description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('mode', choices=stack.MODES)
-    ap.add_argument('--env', default=DEFAULTS.env, help='environment id (<layout>_track: trajectory tracking), layout YAML path or name, or a sim params file')
+    ap.add_argument('--env', default=DEFAULTS.env, help='environment id (<layout>_track: trajectory tracking), layout YAML path or name, skeleton model name (arm2d_6) or YAML path, or a sim params file')
     ap.add_argument('--steps', type=int, default=DEFAULTS.steps, help='train: environment steps')
     ap.add_argument('--eval-episodes', type=int, default=DEFAULTS.eval_episodes)
     ap.add_argument('--seed', type=int, default=DEFAULTS.seed)

@@ -28,9 +28,9 @@ from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from rcl_interfaces.msg import ParameterDescriptor
 
-from muscle_naf.bag_common import (LATCHED_TOPICS, STACK_TOPICS, build_typestore,
-                                   header_stamp, import_type as _import_type,
-                                   rclpy_qos_to_rosbags)
+from muscle_naf.bag_common import (LATCHED_TOPICS, SKELETON_TOPICS, STACK_TOPICS,
+                                   build_typestore, header_stamp,
+                                   import_type as _import_type, rclpy_qos_to_rosbags)
 from muscle_naf.bag_storage import BagSink, FileSyncer
 
 SPLIT_MODES = ('episode', 'episodes', 'run')
@@ -71,7 +71,7 @@ class EpisodeRecorder(Node):
                                 'Run name: prefix of every bag name')
         out = declare('output_dir', '',
                       'Run folder receiving the bags (default: ./bags/<run_name>)')
-        topics = declare('topics', list(STACK_TOPICS),
+        topics = declare('topics', list(STACK_TOPICS) + list(SKELETON_TOPICS),
                          'Topics to record, relative to the node namespace or absolute')
         self.storage = declare('storage', 'mcap', 'Bag storage: mcap or sqlite3')
         self.split = declare('split', 'episode',

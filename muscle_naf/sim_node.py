@@ -14,6 +14,11 @@ tracking.TrackingTask instead: each episode follows a trajectory (a random one d
 node's seeded rng, or the one given to reset_episode), StepFeedback carries r_k, the velocity
 and the activations, and at step 0 the whole reference; in realtime mode target_command steers
 the target point by point.
+
+Skeleton models (env: a model name found as config/models/<name>.yaml, or a model YAML path;
+muscle_naf.stack.skeleton_source): the node runs muscle_sim_node.skeleton.sim.SkeletonSim's
+reaching episodes in the same protocol (StepFeedback's point mass is the hand) and publishes
+joint_states, robot_description, skeleton_model and path markers (muscle_naf.sim_skeleton).
 """
 from __future__ import annotations
 
@@ -38,7 +43,7 @@ from muscle_naf.ros_common import (FRAME_ID, LATCHED_QOS, STREAM_QOS, VIEW_QOS,
                                    on_parameter_change, sigterm_as_keyboard_interrupt,
                                    to_point)
 from muscle_naf.sim_standard import SimulationStandard
-from muscle_naf.stack import TASKS, tracking_source
+from muscle_naf.stack import TASKS, skeleton_source, tracking_source
 from muscle_naf_msgs.msg import MuscleExcitation, MuscleLayout, StepFeedback
 from muscle_naf_msgs.srv import ResetEpisode
 from muscle_sim_node.layout import LayoutError, load_layout
@@ -53,7 +58,8 @@ class MuscleSimNode(Node):
         super().__init__('muscle_sim_node')
         env = declare(self, 'env', 'point2d_6',
                       'Layout: an environment id (config/layouts/<id>.yaml; <layout>_track: '
-                      'tracking on that layout) or a layout YAML path.')
+                      'tracking on that layout) or a layout YAML path; or a skeleton model: '
+                      'a name (config/models/<name>.yaml) or a model YAML path.')
         task_kind = declare(self, 'task', 'auto',
                             'auto: tracking for a tracking env id (<layout>_track), else '
                             'reaching; reaching; tracking (any layout).', choices=list(TASKS))
@@ -108,7 +114,13 @@ class MuscleSimNode(Node):
         if reset_mode != 'layout':
             overrides['reset_point_mass'] = reset_mode == 'true'
         self.rng = np.random.default_rng(None if seed < 0 else seed)
-        if self.tracking:
+        self.skeleton = None    # the skeleton's publishers (muscle_naf.sim_skeleton)
+        model = skeleton_source(env)
+        if model is not None:
+            from muscle_naf.sim_skeleton import SkeletonOutputs, skeleton_task
+            self.task = skeleton_task(model, self.tracking, overrides, seed)
+            self.layout = self.task.layout
+        elif self.tracking:
             from muscle_sim_node.tracking import TRACK_PERIOD, TrackingTask
             self.task = TrackingTask(load_layout(env, **overrides), seed=None if seed < 0 else seed,
                                      control_period=period if period > 0 else TRACK_PERIOD)
@@ -132,6 +144,8 @@ class MuscleSimNode(Node):
         self.pub_point = self.create_publisher(PoseStamped, 'point_mass_pose', VIEW_QOS)
         self.pub_markers = self.create_publisher(MarkerArray, 'muscle_markers', VIEW_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, 'diagnostics', VIEW_QOS)
+        if model is not None:
+            self.skeleton = SkeletonOutputs(self, self.task)
         self.create_subscription(MuscleExcitation, 'excitation', self.on_excitation, STREAM_QOS)
         self.create_subscription(Float64MultiArray, 'excitation_array', self.on_excitation_array,
                                  STREAM_QOS)
@@ -217,6 +231,8 @@ class MuscleSimNode(Node):
         msg.header.frame_id = FRAME_ID
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_feedback.publish(msg)
+        if self.skeleton is not None:
+            self.skeleton.publish_state(r, msg.header.stamp)
         self.last_feedback = msg
         self.last_progress = time.monotonic()
         self.publish_view(r, msg.header.stamp)
@@ -260,6 +276,7 @@ class MuscleSimNode(Node):
             return
         if msg.success_threshold != 0.0:
             self.request_threshold(msg.success_threshold)
+        self.request_share(msg.out_of_domain_share)
         if self.mode == 'realtime':
             self.held_excitation = excitation
             return
@@ -287,6 +304,18 @@ class MuscleSimNode(Node):
         if self.tracking:   # no success threshold in tracking episodes
             return
         self.pending_threshold = None if value == self.task.layout.success_threshold else value
+
+    def request_share(self, value: float):
+        # the controller's share of targets beyond the domain; sampled from the next episode on
+        if getattr(self.task, 'out_of_domain_share', 0.0) == value:
+            return
+        if not (math.isfinite(value) and 0.0 <= value < 1.0) or self.tracking or \
+                not hasattr(self.task, 'out_of_domain_share'):
+            self.bad_input.add('rejected_out_of_domain_share',
+                               f'out_of_domain_share {value}: not in [0, 1) for a point-mass '
+                               'reaching task')
+            return
+        self.task.out_of_domain_share = float(value)
 
     def refuse_reset(self, response, problem: str, kind: str = 'rejected_reset_trajectory'):
         self.bad_input.add(kind, f'reset_episode: {problem}')
@@ -381,7 +410,6 @@ class MuscleSimNode(Node):
         self.commanded_target = x
         self.counts['target_commands'] = self.counts.get('target_commands', 0) + 1
 
-
     # --- outputs --------------------------------------------------------------------------
     def layout_message(self) -> MuscleLayout:
         lay = self.layout
@@ -396,7 +424,9 @@ class MuscleSimNode(Node):
                            max_episode_steps=int(lay.max_episode_steps),
                            tracking=bool(self.tracking),
                            domain_min=to_point(self.task.domain.bounds[0]),
-                           domain_max=to_point(self.task.domain.bounds[1]))
+                           domain_max=to_point(self.task.domain.bounds[1]),
+                           observation_min=to_point(self.task.box[0]),
+                           observation_max=to_point(self.task.box[1]))
         msg.header.frame_id = FRAME_ID
         msg.header.stamp = self.get_clock().now().to_msg()
         return msg
@@ -412,7 +442,8 @@ class MuscleSimNode(Node):
             pose.pose.position = to_point(xyz)
             pose.pose.orientation.w = 1.0
             pub.publish(pose)
-        self.pub_markers.publish(self.markers(r, stamp))
+        self.pub_markers.publish(self.markers(r, stamp) if self.skeleton is None else
+                                 self.skeleton.markers(r, stamp))
 
     def markers(self, r, stamp) -> MarkerArray:
         def marker(mid, mtype, scale, rgba):

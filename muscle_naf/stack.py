@@ -118,6 +118,38 @@ def tracking_source(env: str, task: str = 'auto') -> tuple:
     return task == 'tracking', env
 
 
+def skeleton_source(env: str) -> str | None:
+    """The skeleton model file (config/models/<name>.yaml, docs/SKELETON.md) the simulator's
+    `env` names, else None (a layout). A YAML path is a model file when its top-level mapping
+    has `bodies` or `joints` (a layout file has neither key); a name is a model when no layout
+    has it (muscle_sim_node.layout.layout_dirs: layouts win) and a model does
+    (muscle_sim_node.skeleton.model.model_dirs: $MUSCLE_NAF_MODEL_PATH, the installed and the
+    source tree's config/models). A path that does not exist or does not parse: None (the
+    layout loader then names the file and the problem). No PyBullet here."""
+    import os
+    import yaml
+    from muscle_sim_node.layout import LayoutError, resolve_layout_path
+    text = str(env)
+    path = pathlib.Path(text).expanduser()
+    if path.suffix in ('.yaml', '.yml') or os.sep in text or path.is_file():
+        try:
+            data = yaml.safe_load(path.read_text(encoding='utf-8'))
+        except (OSError, UnicodeDecodeError, yaml.YAMLError):
+            return None
+        return str(path) if isinstance(data, dict) and ('bodies' in data or 'joints' in data) \
+            else None
+    try:
+        resolve_layout_path(text)
+        return None
+    except LayoutError:
+        pass
+    from muscle_sim_node.skeleton.model import ModelError, resolve_model_path
+    try:
+        return str(resolve_model_path(text))
+    except ModelError:
+        return None
+
+
 def agent_config_path(opts: StackOptions) -> str:
     """The agent config: the given one, else the one the env takes by default (the rule of
     naf_agent_node.envutil.default_config_for, muscle_sim_node.layout.tracking_base): the

@@ -30,7 +30,7 @@ import math
 
 import numpy as np
 
-from .layout import Layout
+from .layout import BEYOND_SCALE, Layout
 from .muscles import MuscleSet
 from .physics import rest_position
 
@@ -212,6 +212,33 @@ class MotionDomain:
         pts = np.concatenate(got)[:want]
         return pts[0] if count is None else pts
 
+    def sample_beyond(self, rng: np.random.Generator, box=None, scale=BEYOND_SCALE):
+        """A target outside the domain (the paper's unseen scenario): a direction d (in the
+        x-z plane in 2D), the domain's edge along the ray rest + r d (the domain is star-shaped
+        about the rest position), the target at U(scale) x the edge's r, and no farther than
+        ``box`` (low, high), the observation box, beyond which an observation would be
+        clipped. A direction in which the box leaves no room beyond 1.02 x the edge is drawn
+        again. Returns (target, capped: the box brought the outer scale nearer, redrawn:
+        directions drawn again); ValueError if the box leaves no room at all."""
+        redrawn = 0
+        rel = None if box is None else (np.asarray(box[0]) - self.rest, np.asarray(box[1]) - self.rest)
+        while True:
+            if self.dimension == 2:
+                ang = rng.uniform(0, 2 * math.pi)
+                direction = np.array([math.sin(ang), 0.0, math.cos(ang)])
+            else:
+                v = rng.normal(size=3)
+                direction = v / np.linalg.norm(v)
+            r_edge = float(self._radii(direction[None])[0])
+            room = 0.999 * box_reach(direction, rel) / max(r_edge, 1e-12)
+            if room >= 1.02:
+                break
+            redrawn += 1
+            if redrawn > 200:
+                raise ValueError('the observation box leaves no room outside the domain')
+        lo, hi = min(scale[0], room), min(scale[1], room)
+        return self.rest + direction * r_edge * rng.uniform(lo, hi), bool(hi < scale[1]), redrawn
+
     def closest_reachable(self, point) -> np.ndarray:
         """The point of the domain nearest to `point` (itself if it is inside). In 2D the point
         is first projected onto the plane y = 0."""
@@ -254,6 +281,20 @@ class MotionDomain:
         if np.linalg.norm(cand - x) > np.linalg.norm(pts[best] - x):
             cand = pts[best]
         return cand
+
+
+def box_reach(direction, box) -> float:
+    """How far from the origin along the unit vector ``direction`` the box (low, high of three
+    coordinates, containing the origin) reaches (inf: no box)."""
+    if box is None:
+        return math.inf
+    t = math.inf
+    for d, a, b in zip(direction, box[0], box[1]):
+        if d > 1e-12:
+            t = min(t, b / d)
+        elif d < -1e-12:
+            t = min(t, a / d)
+    return t
 
 
 def domain_for(layout: Layout) -> MotionDomain:

@@ -9,10 +9,13 @@ It also registers the tracking environments 'point2d_6_track', ... (tracking.Tra
 same layouts, 10 ms control, activation dynamics on).
 
 Observation: the target position (x, y, z) in m, float32 (y = 0 in 2D); the observation space
-is the anchors' bounding box (the domain lies inside the anchors' convex hull); in 2D its y
-range is [-h, h] (h: half the box's largest side) although y is always 0, so that scaling
-observations by the space never divides by zero. A target given through reset(options=...)
-outside that box (the task accepts any finite target) is clipped in the observation only.
+is layout.observation_box: the anchors' bounding box, widened to hold every out-of-domain
+target of the unseen-scenario test (layout.BEYOND_SCALE); in 2D its y range is [-h, h] (h:
+half the box's largest side) although y is always 0, so that scaling observations by the space
+never divides by zero. A target given through reset(options=...) outside that box (the task
+accepts any finite target) is clipped in the observation only. MuscleEnv(...,
+out_of_domain_share=s): that share of the sampled targets lies beyond the domain
+(MuscleTask.sample_target), for training.
 Action: the excitations, Box [0, 1]^N float32 (values outside are clipped by the task).
 Reward, termination: task.reward; truncation at layout.max_episode_steps (not terminal).
 info: point_mass (3,), distance (m), success (bool: the target was reached, the step is terminal),
@@ -35,23 +38,24 @@ from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec
 
 from .layout import PAPER_ENVS, TRACK_SUFFIX, Layout, LayoutError, load_layout, \
-    observation_box, resolve_layout_path
+    resolve_layout_path
 from .task import MuscleTask, hindsight_observation
 
 
 class MuscleEnv(gym.Env):
     metadata = {'render_modes': []}
 
-    def __init__(self, layout: str | Layout = 'point2d_6', render_mode=None, **overrides):
+    def __init__(self, layout: str | Layout = 'point2d_6', render_mode=None,
+                 out_of_domain_share: float = 0.0, **overrides):
         if render_mode is not None:
             raise ValueError('MuscleEnv has no render modes; use the ROS node with RViz to view')
         self.render_mode = None
         lay = load_layout(layout, **overrides) if overrides or not isinstance(layout, Layout) \
             else layout
-        self.task = MuscleTask(lay)
+        self.task = MuscleTask(lay, out_of_domain_share=out_of_domain_share)
         self.layout = lay
         n = lay.num_muscles
-        lo, hi = observation_box(lay.anchors, lay.dimension)
+        lo, hi = self.task.box
         self.observation_space = spaces.Box(lo, hi, dtype=np.float32)
         self.action_space = spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32)
         self._first_episode = None
@@ -97,9 +101,11 @@ class MuscleEnv(gym.Env):
         super().reset(seed=seed)
         options = options or {}
         target = options.get('target')
+        beyond = False
         if target is None:
-            target = self.task.domain.sample(self.np_random)
-        result = self.task.reset(target, reset_point_mass=True if seed is not None else None)
+            target, beyond = self.task.sample_target(self.np_random)
+        result = self.task.reset(target, reset_point_mass=True if seed is not None else None,
+                                 beyond=beyond)
         if seed is not None or self._first_episode is None:
             self._first_episode = result.episode
         return self._obs(result), self._info(result)
@@ -154,3 +160,6 @@ register_envs()
 
 # Skeleton models (muscle_sim_node/skeleton, docs/SKELETON.md) register their ids too: arm2d_6.
 from . import skeleton as _skeleton  # noqa: E402,F401
+
+# The goal-conditioned view (HER, e.g. SB3's HerReplayBuffer): muscle_sim_node/goal_env.py.
+from .goal_env import MuscleGoalEnv  # noqa: E402,F401

@@ -79,13 +79,25 @@ OVERRIDABLE = {'control_period', 'max_episode_steps', 'success_threshold', 'succ
 NAME_RE = re.compile(r'^[a-z][a-z0-9_]*$')
 
 
-def observation_box(anchors, dimension: int):
+#: Out-of-domain targets (the paper's unseen scenario) lie 1.2-2x as far from the origin as the
+#: domain's edge in their direction (muscle_sim_node.domain.MotionDomain.sample_beyond): the
+#: training share, the test, and the observation box that must not clip them away.
+BEYOND_SCALE = (1.2, 2.0)
+
+
+def observation_box(anchors, dimension: int, domain=None):
     """Bounds (low, high), float32 (3,) m, of the target observation: the anchors' bounding
-    box (the motion domain lies inside the anchors' convex hull). In 2D, y is always 0 and its
-    range is set to [-h, h] (h: half the box's largest side) so that scaling observations by
-    the box never divides by zero. One definition for the Gymnasium env and the agent node."""
+    box (the motion domain lies inside the anchors' convex hull), widened where needed to hold
+    BEYOND_SCALE[1] x the domain's bounds ``domain = (domain_min, domain_max)`` (reaching
+    envs pass them, so that an out-of-domain target is seen, not clipped). In 2D, y is always
+    0 and its range is set to [-h, h] (h: half the box's largest side) so that scaling
+    observations by the box never divides by zero. One definition for the Gymnasium env and
+    the agent node (which has the domain's bounds from MuscleLayout)."""
     a = np.asarray(anchors, dtype=np.float64).reshape(-1, 3)
     lo, hi = a.min(axis=0), a.max(axis=0)
+    if domain is not None:
+        far = BEYOND_SCALE[1] * np.asarray(domain, dtype=np.float64).reshape(2, 3)
+        lo, hi = np.minimum(lo, far.min(axis=0)), np.maximum(hi, far.max(axis=0))
     if int(dimension) == 2:
         half = 0.5 * float(np.max(hi - lo))
         lo[1], hi[1] = -half, half

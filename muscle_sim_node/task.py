@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .domain import MotionDomain
-from .layout import Layout, load_layout
+from .layout import Layout, load_layout, observation_box
 from .muscles import validate_excitation
 from .physics import MuscleWorld
 
@@ -35,6 +35,11 @@ class EpisodeDoneError(RuntimeError):
 
 #: Distance decreases smaller than this (m) are rounding drift, not progress (MuscleTask).
 MIN_DECREASE = 1e-9
+
+#: Steps after which an episode whose target was drawn beyond the domain is truncated. Such a
+#: target is never reached: the point mass settles within ~10 steps, and the rest of a full
+#: episode would fill the replay with copies of one settled step (hindsight copies included).
+BEYOND_EPISODE_STEPS = 20
 
 
 def reward(prev_distance: float, new_distance: float, step_index: int, threshold: float,
@@ -135,11 +140,21 @@ class StepResult:
 class MuscleTask:
     """Episodes of point-to-point reaching on one layout (a Layout, an env id or a YAML path)."""
 
-    def __init__(self, layout: Layout | str, seed: int | None = None):
+    def __init__(self, layout: Layout | str, seed: int | None = None,
+                 out_of_domain_share: float = 0.0):
+        """out_of_domain_share: the share of sampled targets that lie beyond the motion domain
+        (MotionDomain.sample_beyond, inside the observation box), for training that meets the
+        paper's unseen scenario; 0 (the paper's training distribution): all inside."""
         self._layout = load_layout(layout) if not isinstance(layout, Layout) else layout
         self.world = MuscleWorld(self._layout)
         self.domain = MotionDomain(self._layout, self.world.muscles)
         self.rng = np.random.default_rng(seed)
+        share = float(out_of_domain_share)
+        if not 0.0 <= share < 1.0:
+            raise ValueError(f'out_of_domain_share must be in [0, 1), got {out_of_domain_share!r}')
+        self.out_of_domain_share = share
+        self.box = observation_box(self._layout.anchors, self._layout.dimension,
+                                   self.domain.bounds)
         lay = self._layout
         self.start_position = (self.world.rest.copy() if lay.initial_position is None
                                else np.array(lay.initial_position, dtype=np.float64))
@@ -188,18 +203,26 @@ class MuscleTask:
         """Re-seed the target sampler."""
         self.rng = np.random.default_rng(seed)
 
-    def sample_target(self, rng: np.random.Generator | None = None) -> np.ndarray:
-        return self.domain.sample(self.rng if rng is None else rng)
+    def sample_target(self, rng: np.random.Generator | None = None) -> tuple[np.ndarray, bool]:
+        """(target, beyond): a target uniform over the domain or, with probability
+        out_of_domain_share, beyond it (beyond True; the generator's stream is the paper's
+        when the share is 0)."""
+        rng = self.rng if rng is None else rng
+        if self.out_of_domain_share and rng.random() < self.out_of_domain_share:
+            return self.domain.sample_beyond(rng, self.box)[0], True
+        return self.domain.sample(rng), False
 
-    def reset(self, target: np.ndarray | None = None, *, reset_point_mass: bool | None = None
-              ) -> StepResult:
-        """Start a new episode. target: (3,) m, or None to sample one uniformly over the motion
-        domain. Any finite target is accepted (also outside the domain: the out-of-domain
-        test); in 2D its y is set to 0, the plane P moves in. reset_point_mass overrides the
-        layout's choice for this reset (None: layout.reset_point_mass; the very first episode
-        always starts from rest)."""
+    def reset(self, target: np.ndarray | None = None, *, reset_point_mass: bool | None = None,
+              beyond: bool = False) -> StepResult:
+        """Start a new episode. target: (3,) m, or None to sample one (sample_target). Any
+        finite target is accepted (also outside the domain: the out-of-domain test); in 2D its
+        y is set to 0, the plane P moves in. beyond: the target came from sample_target's
+        beyond-domain draw, so the episode is truncated after BEYOND_EPISODE_STEPS (a given
+        target runs the layout's max_episode_steps). reset_point_mass overrides the layout's
+        choice for this reset (None: layout.reset_point_mass; the very first episode always
+        starts from rest)."""
         if target is None:
-            target = self.sample_target()
+            target, beyond = self.sample_target()
         else:
             target = np.array(target, dtype=np.float64).reshape(-1)
             if target.shape != (3,) or not np.all(np.isfinite(target)):
@@ -217,6 +240,8 @@ class MuscleTask:
         self._step = 0
         self._done = False
         self._target = target
+        self._max_steps = min(self._layout.max_episode_steps, BEYOND_EPISODE_STEPS) if beyond \
+            else self._layout.max_episode_steps
         p = self.world.position
         self._distance = float(np.linalg.norm(p - target))
         return StepResult(episode=self._episode, step=0, target=target.copy(), point_mass=p,
@@ -240,7 +265,7 @@ class MuscleTask:
         lay = self._layout
         r, terminal = reward(self._distance, new, self._step, lay.success_threshold,
                              lay.success_reward, MIN_DECREASE)
-        truncated = (not terminal) and self._step >= lay.max_episode_steps
+        truncated = (not terminal) and self._step >= self._max_steps
         self._distance = new
         self._done = terminal or truncated
         return StepResult(episode=self._episode, step=self._step, target=self._target.copy(),

@@ -37,7 +37,7 @@ from gymnasium import spaces
 
 from .activation import TAU_ACT, TAU_DEACT
 from .domain import MotionDomain
-from .layout import Layout, load_layout
+from .layout import Layout, load_layout, observation_box
 from .muscles import validate_excitation
 from .physics import MuscleWorld
 from .static_opt import StaticOptimizationController
@@ -107,6 +107,12 @@ class TrackingTask:
     @property
     def layout(self) -> Layout:
         return self._layout
+
+    @property
+    def box(self):
+        """(low, high) of a target observation: the anchors' box (layout.observation_box; the
+        trajectories stay inside the domain)."""
+        return observation_box(self._layout.anchors, self._layout.dimension)
 
     @property
     def num_muscles(self) -> int:

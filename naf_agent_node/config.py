@@ -81,6 +81,10 @@ class AgentConfig:
     curriculum_success_rate: float = 0.9        # shrink when the window's rate reaches this
     curriculum_factor: float = 0.8              # new threshold = old * factor
     curriculum_min_threshold: float = 0.0       # floor (0 = none; env units)
+    # --- training targets ---
+    out_of_domain_share: float = 0.0  # share of training episodes (a reaching env of ours)
+                                     # whose target lies beyond the motion domain (the paper's
+                                     # unseen scenario; MuscleTask.sample_target); 0: all inside
     # --- observation ---
     observation: list[str] = field(default_factory=lambda: ['target'])  # what the agent
                                      # observes in a tracking env (muscle_sim_node.tracking_obs
@@ -147,6 +151,7 @@ class AgentConfig:
         need(self.checkpoint_interval >= 0, 'checkpoint_interval', 'must be >= 0 (0 = final only)')
         need(self.num_threads >= 1, 'num_threads', 'must be >= 1')
         need(self.log_interval >= 1, 'log_interval', 'must be >= 1')
+        need(0 <= self.out_of_domain_share < 1, 'out_of_domain_share', 'must be in [0, 1)')
         from muscle_sim_node.tracking_obs import check_components
         try:
             check_components(self.observation, self.lookahead)

@@ -73,10 +73,12 @@ def default_config_for(name: str):
     return TRACK_CONFIG_PATH if tracking_base(name) is not None else None
 
 
-def make_agent_env(name: str, cfg, **kwargs):
+def make_agent_env(name: str, cfg, training: bool = False, **kwargs):
     """make_env(name) for an agent with config cfg: a tracking env observes cfg.observation
     with cfg.lookahead (muscle_sim_node.tracking_obs); any other env observes what it observes
-    (ours: the target), so a config with another observation is refused (EnvError)."""
+    (ours: the target), so a config with another observation is refused (EnvError). With
+    ``training``, a reaching env of ours draws cfg.out_of_domain_share of its targets beyond
+    its motion domain (an evaluation env never does)."""
     env = make_env(name, **kwargs)
     if is_tracking_env(env):
         u = env.unwrapped
@@ -90,6 +92,15 @@ def make_agent_env(name: str, cfg, **kwargs):
         raise EnvError(f'observation={list(cfg.observation)}: {name!r} is a reaching env, which '
                        f'observes the target only (observation components are for tracking '
                        f'envs, <layout>_track)')
+    share = float(getattr(cfg, 'out_of_domain_share', 0.0)) if training else 0.0
+    if share:
+        task = getattr(env.unwrapped, 'task', None)
+        env.close()
+        if not hasattr(task, 'out_of_domain_share'):
+            raise EnvError(f'out_of_domain_share={share}: {name!r} has no motion domain to draw '
+                           f'targets beyond (a point-mass layout env of muscle_sim_node has); '
+                           f'--set out_of_domain_share=0')
+        env = make_env(name, out_of_domain_share=share, **kwargs)
     return env
 
 
@@ -155,7 +166,7 @@ def make_curriculum_env(env_id: str, cfg=None):
     ``info['distance']`` get our SuccessThresholdWrapper (their own threshold disabled with
     ``success_threshold=1e-12`` at creation).
     """
-    base = make_env(env_id) if cfg is None else make_agent_env(env_id, cfg)
+    base = make_env(env_id) if cfg is None else make_agent_env(env_id, cfg, training=True)
     if callable(getattr(base.unwrapped, 'set_success_threshold', None)):
         return base
     thr = get_success_threshold(base)

@@ -202,75 +202,35 @@ def evaluate_agent(agent, env, episodes: int = 500, seed: int = 10_000, keep_tra
                         distance_key=distance_key)
 
 
-def _closest_reachable_fn(env):
-    """closest_reachable(point) for a muscle_sim_node env (its motion domain), or None."""
-    layout = getattr(env.unwrapped, 'layout', None)
-    if layout is None:
-        return None
-    from muscle_sim_node.domain import domain_for
-    dom = domain_for(layout)
-    return lambda p: np.asarray(dom.closest_reachable(np.asarray(p, dtype=np.float64)),
-                                dtype=np.float64)
-
-
-def _box_reach(direction, box) -> float:
-    """How far from the origin along `direction` the observation box (low, high of the first
-    three observation values) reaches (inf: no box)."""
-    if box is None:
-        return math.inf
-    lo, hi = box
-    t = math.inf
-    for d, a, b in zip(direction, lo, hi):
-        if d > 1e-12:
-            t = min(t, b / d)
-        elif d < -1e-12:
-            t = min(t, a / d)
-    return t
-
-
-def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple = (1.2, 2.0),
-                       seed: int = 20_000, closest_reachable: Callable | None = None) -> dict:
+def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple | None = None,
+                       seed: int = 20_000) -> dict:
     """The paper's unseen-scenario test: targets outside the reachable domain.
 
-    Targets are pushed radially outward from the domain's edge to ``scale`` x its reach, and
-    no farther than the env's observation box (beyond it the env clips the observation: the
-    agent could not see the target; ``box_capped`` counts the targets the box brought nearer
-    than scale[1]); a direction in which the box leaves no room beyond 1.02 x the edge is
-    drawn again (``directions_redrawn``). The point mass should end where the domain is
-    closest to the target: we report the gap |P_final - closest_reachable(T)| (and, for
-    reference, |P_final - T| and |closest_reachable(T) - T|).
-    """
-    cr = closest_reachable or _closest_reachable_fn(env)
-    if cr is None:
-        return {'skipped': 'no closest_reachable() available (muscle_sim_node.domain)'}
+    Targets from MotionDomain.sample_beyond (scale, by default layout.BEYOND_SCALE, x the
+    edge's reach, no farther than the env's observation box, beyond which the env would clip
+    the observation): ``box_capped`` counts the targets the box brought nearer than scale[1], ``directions_redrawn`` the
+    directions with no room). The point mass should end where the domain is closest to the
+    target: we report the gap |P_final - closest_reachable(T)| (and, for reference,
+    |P_final - T| and |closest_reachable(T) - T|). A muscle_sim_node reaching env only (it
+    has a layout, hence a motion domain)."""
+    layout = getattr(env.unwrapped, 'layout', None)
+    if layout is None:
+        return {'skipped': 'the env has no layout, hence no motion domain (muscle_sim_node.domain)'}
+    from muscle_sim_node.domain import domain_for
+    from muscle_sim_node.layout import BEYOND_SCALE
+    dom, scale = domain_for(layout), scale or BEYOND_SCALE
     rng = np.random.default_rng(seed)
-    u = env.unwrapped
     space = getattr(env, 'observation_space', None)
     box = None if space is None or not hasattr(space, 'low') or space.shape[0] < 3 else \
         (np.asarray(space.low[:3], np.float64), np.asarray(space.high[:3], np.float64))
     gaps, dists, floor = [], [], []
     capped = redrawn = 0
-    dim = int(getattr(getattr(u, 'layout', None), 'dimension', 3) or 3)
-    ep = 0
-    while ep < episodes:
-        # a direction in the motion plane (2D: x-z) and a radius beyond the reachable edge
-        if dim == 2:
-            ang = rng.uniform(0, 2 * math.pi)
-            direction = np.array([math.sin(ang), 0.0, math.cos(ang)])
-        else:
-            v = rng.normal(size=3)
-            direction = v / np.linalg.norm(v)
-        edge = cr(direction * 10.0)               # far away along this direction
-        r_edge = float(np.linalg.norm(edge))
-        room = 0.999 * _box_reach(direction, box) / max(r_edge, 1e-12)
-        if room < 1.02:
-            redrawn += 1
-            if redrawn > 100 * episodes:
-                return {'skipped': 'the observation box leaves no room outside the domain'}
-            continue
-        lo, hi = min(scale[0], room), min(scale[1], room)
-        capped += hi < scale[1]
-        target = direction * r_edge * rng.uniform(lo, hi)
+    for ep in range(episodes):
+        try:
+            target, cap, again = dom.sample_beyond(rng, box, scale)
+        except ValueError as e:
+            return {'skipped': str(e)}
+        capped, redrawn = capped + cap, redrawn + again
         try:
             obs, info = env.reset(seed=seed + ep, options={'target': target.tolist()})
         except TypeError:
@@ -283,11 +243,10 @@ def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple =
             if term or trunc:
                 break
         p = np.asarray(last['point_mass'], dtype=np.float64)
-        c = cr(target)
+        c = dom.closest_reachable(target)
         gaps.append(float(np.linalg.norm(p - c)))
         dists.append(float(np.linalg.norm(p - target)))
         floor.append(float(np.linalg.norm(c - target)))
-        ep += 1
     g = np.asarray(gaps)
     return {'n': episodes, 'gap_rmse': float(np.sqrt(np.mean(g ** 2))),
             'gap_mean': float(g.mean()), 'gap_median': float(np.median(g)),

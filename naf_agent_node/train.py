@@ -306,7 +306,7 @@ def _run(args) -> int:
             agent = NAFAgent.for_env(eval_env, cfg, seed=args.seed)
         torch.set_num_threads(cfg.num_threads)
         env = make_curriculum_env(args.env, cfg) if cfg.curriculum else \
-            make_agent_env(args.env, cfg)
+            make_agent_env(args.env, cfg, training=True)
     except EnvError as e:
         raise CliError(str(e)) from None
     label = env_label(eval_env, args.env)

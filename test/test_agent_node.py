@@ -236,3 +236,23 @@ def test_evaluation_after_training_uses_the_layouts_threshold(tmp_path):
     assert stats['skipped_episodes'] == 1 + len(stale)
     # Training episodes succeeded at up to 20 mm
     assert any(int(r[6]) and 0.005 < float(r[5]) <= 0.02 for r in train), train
+
+
+def test_training_over_dds_meets_targets_beyond_the_domain_and_evaluation_does_not(tmp_path):
+    """out_of_domain_share travels in MuscleExcitation: while learning, the simulator draws
+    that share of its targets beyond the domain (such an episode is truncated after
+    task.BEYOND_EPISODE_STEPS, unsuccessful: an in-domain episode ends only by success or
+    after max_episode_steps); while evaluating, the agent asks for 0."""
+    from muscle_sim_node.task import BEYOND_EPISODE_STEPS
+    res = bringup('train', '--env', 'point2d_6', '--steps', '800', '--eval-episodes', '4',
+                  '--no-record', '--run-dir', str(tmp_path), '--seed', '4',
+                  '--set', 'out_of_domain_share=0.5')
+    assert res.returncode == 0, res.stdout + res.stderr
+    rows = read_csv_rows(tmp_path / 'episodes_train.csv')
+
+    def beyond(r):
+        return int(r[3]) == BEYOND_EPISODE_STEPS and not int(r[6])
+    train = [r for r in rows if r[0] == 'train']
+    evaluate = [r for r in rows if r[0] == 'evaluate']
+    assert sum(map(beyond, train)) >= 3, train
+    assert evaluate and not any(map(beyond, evaluate[1:])), evaluate   # [0]: began while learning

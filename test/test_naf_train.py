@@ -155,3 +155,21 @@ def test_out_of_domain_targets_are_outside_the_domain_and_inside_the_box(env_id)
         assert not dom.contains(t)
     assert res['closest_reachable_to_target_mean'] > 0
     env.close()
+
+
+def test_training_envs_draw_the_configs_out_of_domain_share():
+    """make_agent_env(training=True) gives a reaching env of ours cfg.out_of_domain_share; the
+    evaluation env (training=False) keeps the paper's targets; an env without a motion domain
+    refuses a share > 0 with one line."""
+    from naf_agent_node.config import ConfigError
+    from naf_agent_node.envutil import EnvError, make_agent_env
+    cfg = load_agent_config(None, ['out_of_domain_share=0.25'])
+    train_env = make_agent_env('point2d_6', cfg, training=True)
+    eval_env = make_agent_env('point2d_6', cfg)
+    assert train_env.unwrapped.task.out_of_domain_share == 0.25
+    assert eval_env.unwrapped.task.out_of_domain_share == 0.0
+    train_env.close(), eval_env.close()
+    with pytest.raises(EnvError, match='no motion domain'):
+        make_agent_env('Pendulum-v1', cfg, training=True)
+    with pytest.raises(ConfigError, match='out_of_domain_share'):
+        load_agent_config(None, ['out_of_domain_share=1.0'])

@@ -140,3 +140,48 @@ def test_success_region_share(domains, name, share):
     pts = rng.uniform(lo, hi, size=(20000, 3))
     frac = d.contains(pts).mean()
     assert frac * np.prod(box[dims]) == pytest.approx(d.measure, rel=0.03)
+
+
+@pytest.mark.parametrize('name', ['point2d_6', 'point3d_8'])
+def test_beyond_domain_targets_lie_outside_and_inside_the_observation_box(domains, name):
+    """sample_beyond: every target is outside the domain, inside the box given, at 1.2-2x the
+    reach of the domain's edge from the rest position (or nearer, counted as capped, where the
+    box ends first)."""
+    from muscle_sim_node.layout import BEYOND_SCALE, observation_box
+    dom = domains(name)
+    box = observation_box(dom.anchors, dom.dimension, dom.bounds)
+    rng = np.random.default_rng(3)
+    capped = 0
+    for _ in range(40):
+        t, cap, _ = dom.sample_beyond(rng, box)
+        capped += cap
+        assert not dom.contains(t)
+        assert np.all(t >= box[0]) and np.all(t <= box[1])
+        d = (t - dom.rest) / np.linalg.norm(t - dom.rest)
+        edge = dom.rest + dom._radii(d[None])[0] * d
+        assert dom.margin(edge[None])[0] == pytest.approx(0.0, abs=1e-6)    # on the boundary
+        ratio = np.linalg.norm(t - dom.rest) / np.linalg.norm(edge - dom.rest)
+        assert 1.02 * 0.999 - 1e-9 <= ratio <= BEYOND_SCALE[1] + 1e-9
+        assert cap or ratio >= BEYOND_SCALE[0] - 1e-9
+        if dom.dimension == 2:
+            assert t[1] == 0.0
+    assert capped < 40
+
+
+def test_the_observation_box_holds_twice_the_domain(domains):
+    """With the domain's bounds, the box grows to hold BEYOND_SCALE[1] x them (3D: the anchors'
+    cube alone would clip every out-of-domain target); without, it is the anchors' box."""
+    from muscle_sim_node.layout import BEYOND_SCALE, observation_box
+    dom = domains('point3d_8')
+    lo0, hi0 = observation_box(dom.anchors, 3)
+    lo, hi = observation_box(dom.anchors, 3, dom.bounds)
+    assert np.allclose(hi0, dom.anchors.max(axis=0)) and np.all(hi0 < BEYOND_SCALE[1] * dom.bounds[1])
+    assert np.allclose(hi, BEYOND_SCALE[1] * dom.bounds[1], atol=1e-6)
+    assert np.allclose(lo, BEYOND_SCALE[1] * dom.bounds[0], atol=1e-6)
+
+
+def test_a_box_with_no_room_outside_the_domain_is_an_error(domains):
+    dom = domains('point2d_6')
+    lo, hi = dom.bounds
+    with pytest.raises(ValueError, match='no room'):
+        dom.sample_beyond(np.random.default_rng(0), (0.5 * lo, 0.5 * hi))

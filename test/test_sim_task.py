@@ -208,3 +208,40 @@ def test_hindsight_future_goal_is_scored_by_the_reward_rule():
     assert (r, term) == (5.0, True)
     with pytest.raises(ValueError):
         hindsight_transition(p, 4, 0.005, 5.0, 2, goal=[0.02, 0, 0])
+
+
+def test_out_of_domain_share_of_sampled_targets():
+    """share 0 draws exactly the paper's stream (domain.sample); share s draws about s of the
+    targets beyond the domain, each inside the observation box (seen unclipped) and flagged;
+    such an episode is truncated after BEYOND_EPISODE_STEPS, a given target's is not."""
+    from muscle_sim_node.task import BEYOND_EPISODE_STEPS
+    from muscle_sim_node.domain import domain_for
+    from muscle_sim_node.layout import load_layout
+    lay = load_layout('point2d_6')
+    dom = domain_for(lay)
+    plain = MuscleTask(lay)
+    a, b = np.random.default_rng(7), np.random.default_rng(7)
+    for _ in range(20):
+        t, beyond = plain.sample_target(a)
+        assert np.array_equal(t, dom.sample(b)) and not beyond
+    mixed = MuscleTask(lay, out_of_domain_share=0.3)
+    rng = np.random.default_rng(1)
+    drawn = [mixed.sample_target(rng) for _ in range(300)]
+    targets = np.array([t for t, _ in drawn])
+    outside = ~dom.contains(targets)
+    assert np.array_equal(outside, [b for _, b in drawn])
+    assert 0.2 < outside.mean() < 0.4
+    lo, hi = mixed.box
+    assert np.all(targets >= lo) and np.all(targets <= hi)
+    for bad in (-0.1, 1.0, float('nan')):
+        with pytest.raises(ValueError, match='out_of_domain_share'):
+            MuscleTask(lay, out_of_domain_share=bad)
+
+    beyond = targets[outside][0]
+    for flag, steps in ((True, BEYOND_EPISODE_STEPS), (False, lay.max_episode_steps)):
+        mixed.reset(beyond, beyond=flag)
+        n, r = 0, None
+        while r is None or not r.done:
+            r = mixed.step(np.zeros(lay.num_muscles))
+            n += 1
+        assert r.truncated and not r.terminal and n == steps

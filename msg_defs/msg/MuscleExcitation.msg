@@ -16,3 +16,8 @@ string controller
 # d_thres (m) the controller asks for from the next episode on (its curriculum); 0 keeps the
 # current one. Values outside (0, 1] are refused (the excitation still applies).
 float64 success_threshold
+# Share of the next episodes' sampled targets the controller asks to lie beyond the motion
+# domain (its training distribution; muscle_sim_node.task.MuscleTask.sample_target), in [0, 1);
+# 0: the paper's targets, all inside (what an evaluating controller asks for). Other values are
+# refused (the excitation still applies); a tracking or skeleton simulator refuses any > 0.
+float64 out_of_domain_share

@@ -26,6 +26,13 @@ uint32 max_episode_steps
 # Axis-aligned bounds of the reachable motion domain in frame world (m).
 geometry_msgs/Point domain_min
 geometry_msgs/Point domain_max
+# The box the simulator's own task observes targets in (frame world, m; low < high on every
+# axis): a controller scales target observations by it, as the in-process trainer scales by
+# the Gymnasium env's observation space. Point-mass reaching: layout.observation_box (the
+# anchors' box widened to hold the out-of-domain targets); tracking: the anchors' box; a
+# skeleton: the hand's workspace box.
+geometry_msgs/Point observation_min
+geometry_msgs/Point observation_max
 # True: the simulator runs tracking episodes (the target moves along a trajectory, given at
 # step 0 in StepFeedback.reference; reward -distance / 1 mm, never terminal); false: reaching.
 bool tracking
