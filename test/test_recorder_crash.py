@@ -155,7 +155,11 @@ def test_sigkill_of_the_recorder_in_a_training_run(tmp_path):
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and bringup.poll() is None:
             watch.poll()
-            if killed is None and watch.rows and time.time() - watch.rows[0][2] >= KILL_AFTER_S:
+            now = time.time()
+            settled = sum(r['mode'] == 'train' and seen <= now - 1.5 for r, _, seen in watch.rows)
+            # the kill: KILL_AFTER_S into training, once over 25 episodes ended > 1.5 s before
+            if killed is None and watch.rows and now - watch.rows[0][2] >= KILL_AFTER_S and \
+                    settled > 25:
                 recorders = children(bringup.pid, 'episode_recorder')
                 assert len(recorders) == 1, recorders
                 t_kill = time.time()
