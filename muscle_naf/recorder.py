@@ -326,10 +326,12 @@ class EpisodeRecorder(Node):
     def _check_loss(self, episode: int, step: int):
         last = self.last_feedback
         self.last_feedback = (episode, step)
-        if last is None or episode < last[0]:      # first one, or the simulator restarted
-            return
         before = self.missed_steps + self.missed_episodes
-        if episode == last[0]:
+        if last is None or episode < last[0]:
+            # the first one, or the simulator restarted: the steps of this episode before it
+            # are missing from its bag (earlier episodes may predate this recorder)
+            self.missed_steps += step
+        elif episode == last[0]:
             self.missed_steps += max(0, step - last[1] - 1)   # a repeat (same step) is no loss
         else:
             self.missed_episodes += episode - last[0] - 1
@@ -337,8 +339,10 @@ class EpisodeRecorder(Node):
         if self.missed_steps + self.missed_episodes > before:
             self.get_logger().warning(
                 f'step_feedback lost before episode {episode} step {step} (so far '
-                f'{self.missed_steps} steps, {self.missed_episodes} whole episodes): the '
-                f'recorder falls behind, try a coarser split', throttle_duration_sec=5.0)
+                f'{self.missed_steps} steps, {self.missed_episodes} whole episodes): '
+                + ('the recorder joined after the episode began' if last is None else
+                   'the recorder falls behind, try a coarser split'),
+                throttle_duration_sec=5.0)
 
     def _flush_held(self, force=False):
         """Attribute and write the untagged messages held for at least HOLD_S."""

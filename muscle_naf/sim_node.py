@@ -52,6 +52,9 @@ from muscle_sim_node.task import MuscleTask
 from muscle_sim_node.trajectories import Trajectory, check_domain
 
 
+LISTEN_WAIT_S = 10.0   # the longest start-up wait for feedback_subscribers
+
+
 class MuscleSimNode(Node):
 
     def __init__(self):
@@ -85,6 +88,11 @@ class MuscleSimNode(Node):
             self, 'feedback_timeout', 1.0,
             'Lock-step: wall time (s) without a valid excitation before the last feedback is '
             'republished, so one lost message never deadlocks the loop.', low=0.01, high=3600.0)
+        self.feedback_subscribers = declare(
+            self, 'feedback_subscribers', 0,
+            'Readers of step_feedback (controller + recorders) to wait for, at most '
+            f'{LISTEN_WAIT_S:g} s after start-up, before the first step: a recorder started '
+            'with the stack then has the first episode whole. 0: do not wait.', low=0, high=100)
         self.realtime_factor = declare(self, 'realtime_factor', 1.0,
                                        'Realtime mode: simulated seconds per wall second.',
                                        low=0.001, high=1000.0)
@@ -157,6 +165,7 @@ class MuscleSimNode(Node):
         self.pending_threshold = None
 
         self.last_feedback: StepFeedback | None = None
+        self.started = time.monotonic()
         self.last_progress = time.monotonic()
         self.last_view = -float('inf')
         self.held_excitation = np.zeros(self.task.num_muscles)
@@ -196,9 +205,19 @@ class MuscleSimNode(Node):
         """Stepping's one gate: `excitation` becomes the current excitation and takes one
         control step, unless the simulation is paused or stopped (muscle_naf.sim_standard),
         which only holds it."""
+        if self.awaiting_listeners():
+            # dropped, not held: the match republishes the step-0 feedback and the controller
+            # answers it again (after LISTEN_WAIT_S the first step goes ahead regardless)
+            self.counts['awaiting_listeners'] = self.counts.get('awaiting_listeners', 0) + 1
+            return
         self.held_excitation = excitation
         if self.standard.admit_step():
             self.step_held()
+
+    def awaiting_listeners(self) -> bool:
+        return (self.counts['steps'] == 0
+                and time.monotonic() - self.started < LISTEN_WAIT_S
+                and self.pub_feedback.get_subscription_count() < self.feedback_subscribers)
 
     def step_held(self):
         """One control step with the current excitation, whatever the simulation state."""

@@ -192,7 +192,8 @@ def node_specs(opts: StackOptions, run: pathlib.Path) -> list:
     sim_params, sim_extra = sim_source(opts.env)
     for i, ns in enumerate(ns_list):
         specs.append(NodeSpec(f'sim{i}', 'muscle_sim_node', ns, sim_params,
-                              {**sim_extra, 'seed': opts.seed + i, 'mode': 'lockstep'}))
+                              {**sim_extra, 'seed': opts.seed + i, 'mode': 'lockstep',
+                               'feedback_subscribers': 2 if opts.record else 1}))
     agent = {'mode': opts.mode, 'config': agent_config_path(opts), 'run_dir': str(run),
              'seed': opts.seed, 'train_steps': opts.steps, 'eval_episodes': opts.eval_episodes,
              'env_namespaces': ns_list, 'excitation_subscribers': 2 if opts.record else 1}

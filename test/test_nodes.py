@@ -231,3 +231,22 @@ def test_one_command_source_at_a_time(sim_factory, client):
     c.send(episode, 1, [0.5] * 6, controller='agent_b')                 # b takes over
     c.wait_step(episode, 2)
     c.spin_until(lambda: int(c.diagnostics.get('claim_handovers', 0)) == 2, 5, 'handover')
+
+
+def test_first_step_waits_for_feedback_subscribers(sim_factory, client):
+    """feedback_subscribers:=2: the controller's excitations for step 0 are dropped until a
+    second reader (a recorder) listens, which then gets step 0 and the whole episode."""
+    sim_factory('point2d_6', '-p', 'seed:=4', '-p', 'feedback_subscribers:=2')
+    c = client()
+    c.wait_ready()
+    first = c.spin_until(lambda: c.feedback and c.feedback[0], 10, 'step 0')
+    for _ in range(5):                 # answered, but nobody else listens: no step
+        c.send(first.episode, 0, [0.3] * 6)
+        c.spin_for(0.3)
+    assert all(f.step == 0 for f in c.feedback), [f.step for f in c.feedback]
+    recorder = client()
+    recorder.spin_until(lambda: recorder.feedback, 10, 'step 0 republished to the new reader')
+    assert (recorder.feedback[0].episode, recorder.feedback[0].step) == (first.episode, 0)
+    c.send(first.episode, 0, [0.3] * 6)
+    c.wait_step(first.episode, 1)
+    recorder.wait_step(first.episode, 1)

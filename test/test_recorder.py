@@ -369,7 +369,8 @@ def test_best_effort_publisher_is_recorded(tmp_path):
 
 def test_loss_counter_finds_holes_in_the_feedback_sequence():
     """EpisodeRecorder._check_loss on its own (no ROS graph needed): holes in the step or
-    episode sequence count as lost; repeats and simulator restarts do not."""
+    episode sequence count as lost, and so do the steps of the first episode seen before its
+    first feedback (its bag lacks them); repeats and simulator restarts do not."""
     from muscle_naf.recorder import EpisodeRecorder
 
     class Log:
@@ -390,3 +391,6 @@ def test_loss_counter_finds_holes_in_the_feedback_sequence():
     rec._check_loss(0, 0)          # the simulator restarted: counting starts again
     rec._check_loss(0, 1)
     assert (rec.missed_steps, rec.missed_episodes) == (3, 2)
+    rec.last_feedback = None       # a recorder that first hears episode 7 at step 54
+    rec._check_loss(7, 54)
+    assert (rec.missed_steps, rec.missed_episodes) == (57, 2)
