@@ -1,64 +1,70 @@
-"""Training throughput through the ROS 2 nodes vs the in-process loop, same agent settings.
+"""Training throughput through the ROS 2 nodes against the in-process trainer, one run.
 
-    source env.sh && python bench/bench_ros_throughput.py --steps 4000 --sims 1 2 3
+    source env.sh && python bench/bench_ros_throughput.py --steps 10000 --sims 1 2 3 \
+        [--repeat 2] [--out runs/bench_results/ros_throughput.json]
 
-Prints, in one run on this machine: the raw DDS round-trip limit (Python ping-pong of a
-24-float message), in-process training steps/s (NAFAgent + MuscleEnv, one update per step),
-and the ROS path (muscle_sim_node(s) + naf_agent_node via muscle_naf_bringup, lock-step),
-as steps/s and as a share of in-process.
+Prints, side by side on this machine:
+- the raw DDS round-trip limit (Python ping-pong of a 24-float message);
+- the in-process trainer (naf_agent_node.train.Trainer, the shipped config: pipelined update)
+  and the same without the pipeline, from scratch over --steps steps like the nodes;
+- the ROS path (muscle_naf_bringup train: simulator node(s) + agent node, lock-step), with
+  the bringup's recorder and without (--no-record), as steps/s and as a share of the
+  in-process trainer; with the recorder, what it lost (its last log line).
+--repeat runs the ROS rows that many times, interleaved, and reports each and the median.
 """
 import argparse
 import json
 import pathlib
+import re
+import statistics
 import subprocess
 import sys
 import tempfile
-import time
-
-import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 
-def in_process(env_id: str, steps: int, seed: int) -> float:
-    """The node's loop without ROS: act, step, observe, update; end_episode at episode ends."""
+def in_process(env_id: str, steps: int, seed: int, pipeline: bool) -> float:
+    """The trainer over `steps` steps from a fresh agent (warm-up included, as over ROS)."""
     import gymnasium as gym
     import muscle_sim_node.envs  # noqa: F401
+    from bench_naf_speed import train_loop
     from naf_agent_node.agent import NAFAgent
     from naf_agent_node.config import load_agent_config
-    env = gym.make(env_id)
-    agent = NAFAgent.for_env(env.unwrapped, load_agent_config(), seed=seed)
-    obs, _ = env.reset(seed=seed)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        action = agent.act(obs, explore=True)
-        obs2, reward, terminal, truncated, _ = env.step(action)
-        agent.observe(obs, action, reward, obs2, terminal)
-        agent.update()
-        obs = obs2
-        if terminal or truncated:
-            agent.end_episode(success=terminal)
-            obs, _ = env.reset()
-    return steps / (time.perf_counter() - t0)
+    env = gym.make(env_id).unwrapped
+    agent = NAFAgent.for_env(env, load_agent_config(None, [f'pipeline={str(pipeline).lower()}']),
+                             seed=seed)
+    env.reset(seed=seed)
+    return train_loop(env, agent, steps)[0]
 
 
-def through_ros(env_id: str, steps: int, sims: int, seed: int) -> dict:
+def through_ros(env_id: str, steps: int, sims: int, seed: int, record: bool) -> dict:
     with tempfile.TemporaryDirectory() as run:
         cmd = ['muscle_naf_bringup', 'train', '--env', env_id, '--steps', str(steps),
-               '--num-sims', str(sims), '--eval-episodes', '0', '--no-record', '--quiet',
-               '--seed', str(seed), '--run-dir', run]
+               '--num-sims', str(sims), '--eval-episodes', '0', '--quiet',
+               '--seed', str(seed), '--run-dir', run] + ([] if record else ['--no-record'])
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
         if res.returncode != 0:
             raise SystemExit(f'bringup failed:\n{res.stdout}\n{res.stderr}')
-        return json.loads(pathlib.Path(run, 'training.json').read_text())
+        out = json.loads(pathlib.Path(run, 'training.json').read_text())
+        lost = []
+        for log in sorted(pathlib.Path(run, 'logs').glob('recorder*.log')):
+            m = re.search(r'step_feedback lost: (\d+) steps, (\d+) whole episodes',
+                          log.read_text())
+            lost.append([int(m.group(1)), int(m.group(2))] if m else None)
+        out['recorder_lost_steps_episodes'] = lost
+        return out
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--env', default='point2d_6')
-    ap.add_argument('--steps', type=int, default=4000)
-    ap.add_argument('--sims', type=int, nargs='+', default=[1, 2])
+    ap.add_argument('--steps', type=int, default=10000)
+    ap.add_argument('--sims', type=int, nargs='+', default=[1, 2, 3])
+    ap.add_argument('--repeat', type=int, default=1)
     ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--out', type=pathlib.Path)
     a = ap.parse_args()
     from muscle_naf.isolation import claim_domain_id
     claim_domain_id()
@@ -66,13 +72,32 @@ def main():
     ping = dds_pingpong.measure(2000)
     print(f"DDS ping-pong limit: {ping['round_trips_per_s']:.0f} round trips/s "
           f"(median {ping['median_ms']:.2f} ms, p99 {ping['p99_ms']:.2f} ms)", flush=True)
-    base = in_process(a.env, a.steps, a.seed)
-    print(f'in-process training ({a.env}, {a.steps} steps): {base:.0f} steps/s', flush=True)
-    for k in a.sims:
-        r = through_ros(a.env, a.steps, k, a.seed)
-        print(f"ROS path, {k} simulator node(s): {r['steps_per_s']:.0f} steps/s "
-              f"({100 * r['steps_per_s'] / base:.0f} % of in-process), "
-              f"{r['steps']} steps in {r['wall_s']:.1f} s", flush=True)
+    base = in_process(a.env, a.steps, a.seed, pipeline=True)
+    seq = in_process(a.env, a.steps, a.seed, pipeline=False)
+    print(f'in-process trainer ({a.env}, {a.steps} steps): {base:.0f} steps/s; without the '
+          f'pipeline {seq:.0f}', flush=True)
+    rows = {}
+    for _ in range(a.repeat):
+        for k in a.sims:
+            for record in (True, False):
+                r = through_ros(a.env, a.steps, k, a.seed, record)
+                rows.setdefault(f'{k} sims, {"recording" if record else "no recorder"}',
+                                []).append(r)
+                print(f"ROS, {k} simulator node(s), {'recording' if record else 'no recorder'}:"
+                      f" {r['steps_per_s']:.0f} steps/s ({r['steps_per_s'] / base:.2f} x the "
+                      f"in-process trainer), {r['steps']} steps in {r['wall_s']:.1f} s"
+                      + (f"; recorder lost (steps, episodes) {r['recorder_lost_steps_episodes']}"
+                         if record else ''), flush=True)
+    summary = {name: statistics.median(r['steps_per_s'] for r in runs)
+               for name, runs in rows.items()}
+    print('median steps/s (x in-process trainer):', ', '.join(
+        f'{name}: {v:.0f} ({v / base:.2f})' for name, v in summary.items()), flush=True)
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps({'args': {k: str(v) for k, v in vars(a).items()},
+                                     'ping': ping, 'in_process': base,
+                                     'in_process_sequential': seq, 'ros': rows,
+                                     'median': summary}, indent=2))
 
 
 if __name__ == '__main__':

@@ -91,6 +91,27 @@ def header_stamp(type_name: str, data: bytes, header_first=frozenset()):
     return struct.unpack_from('<iI' if data[1] else '>iI', data, offset)
 
 
+def episode_step(data: bytes):
+    """(episode, step) of a STEP_TAGGED message (std_msgs/Header, then uint32 episode and
+    uint32 step), read from its CDR bytes without deserialising; None if truncated."""
+    if len(data) < 16:
+        return None
+    end = '<' if data[1] else '>'
+    # header: stamp (8 bytes), frame_id (uint32 length with the NUL, then its bytes); then
+    # the uint32s, aligned to 4 from the start of the payload (after the 4-byte prefix)
+    length = struct.unpack_from(end + 'I', data, 12)[0]
+    offset = 4 + ((12 + length + 3) & ~3)
+    if len(data) < offset + 8:
+        return None
+    return struct.unpack_from(end + 'II', data, offset)
+
+
+# Messages with an episode field: the recorder files them by it.
+EPISODE_TAGGED = {f'muscle_naf_msgs/msg/{n}' for n in
+                  ('StepFeedback', 'MuscleExcitation', 'EpisodeSummary')}
+# Those whose episode and step follow the header (episode_step reads them).
+STEP_TAGGED = {'muscle_naf_msgs/msg/StepFeedback', 'muscle_naf_msgs/msg/MuscleExcitation'}
+
 HEADER_FIRST = {
     'geometry_msgs/msg/PoseStamped', 'muscle_naf_msgs/msg/MuscleLayout',
     'muscle_naf_msgs/msg/StepFeedback', 'muscle_naf_msgs/msg/MuscleExcitation',

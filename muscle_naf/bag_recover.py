@@ -28,15 +28,13 @@ import pathlib
 import sqlite3
 import sys
 
-from muscle_naf.bag_common import CD_PREFIX, BagError, fail, one_line
+from muscle_naf.bag_common import CD_PREFIX, EPISODE_TAGGED, BagError, fail, one_line
 from muscle_naf.bag_scan import McapScan, NotMcap, mcap_tail_ok, scan_mcap, serialized_metadata
 from muscle_naf.bag_storage import (TopicInfo, embedded_text, lock_storage, metadata_dict,
                                     write_metadata)
 
 PROG = 'bag_recover'
 STORAGE_SUFFIXES = ('.mcap', '.db3')
-EPISODE_TAGGED = {f'muscle_naf_msgs/msg/{n}' for n in
-                  ('StepFeedback', 'MuscleExcitation', 'EpisodeSummary')}
 
 
 class Result:

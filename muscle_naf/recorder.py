@@ -20,7 +20,8 @@ import time
 from collections import OrderedDict, deque
 
 import rclpy
-from rclpy.exceptions import ParameterException
+from rclpy.callback_groups import CallbackGroup
+from rclpy.exceptions import InvalidHandle, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -28,26 +29,39 @@ from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from rcl_interfaces.msg import ParameterDescriptor
 
-from muscle_naf.bag_common import (LATCHED_TOPICS, SKELETON_TOPICS, STACK_TOPICS,
+from muscle_naf.bag_common import (EPISODE_TAGGED, LATCHED_TOPICS, SKELETON_TOPICS,
+                                   STACK_TOPICS, STEP_TAGGED, episode_step,
                                    build_typestore, header_stamp,
                                    import_type as _import_type, rclpy_qos_to_rosbags)
 from muscle_naf.bag_storage import BagSink, FileSyncer
 
 SPLIT_MODES = ('episode', 'episodes', 'run')
 # Topics whose messages carry their own episode number (field `episode`).
-EPISODE_TAGGED = {
-    'muscle_naf_msgs/msg/StepFeedback',
-    'muscle_naf_msgs/msg/MuscleExcitation',
-    'muscle_naf_msgs/msg/EpisodeSummary',
-}
 PENDING_LIMIT = 10000  # untagged messages kept while no episode has been seen yet
 HOLD_S = 0.05  # untagged messages wait this long for the step_feedback they go with
+TAKE_PERIOD = 0.01  # s between takes of everything the readers hold (see TakenByTheRecorder)
 # Reader history per recorded stream topic. DDS acknowledges a sample once it is in this
 # history, so the writer's depth does not protect a recorder that stalls (a bag closing, a
 # descheduled process): its own history must hold the backlog. 1000 lost 0.3 % of the
 # step_feedback in the main job (docs/NODES.md); 20000 is ~20 s of the stack's traffic per
 # topic at training speed, a few MB.
 STREAM_DEPTH = 20000
+
+
+class TakenByTheRecorder(CallbackGroup):
+    """The group of the recorded topics' subscriptions: no executor runs them. The
+    recorder takes whatever their readers hold every TAKE_PERIOD instead, which costs a
+    fraction of the classic executor's wait-set rebuild per message (Jazzy's EventsExecutor
+    fails on callbacks that take the MessageInfo, which the receive stamps come from)."""
+
+    def can_execute(self, entity) -> bool:
+        return False
+
+    def beginning_execution(self, entity) -> bool:
+        return False
+
+    def ending_execution(self, entity) -> None:
+        pass
 
 
 class EpisodeRecorder(Node):
@@ -113,6 +127,7 @@ class EpisodeRecorder(Node):
         self.syncer = FileSyncer(self.fsync_period,
                                  on_error=lambda text: self.get_logger().warning(text))
         self.syncer.add(self.out_dir, self.out_dir.parent)
+        self.taken_here = TakenByTheRecorder()
         self.header_first = set()  # recorded types starting with a std_msgs/Header
         self.subs = {}          # resolved topic -> Subscription
         self.types = {}         # resolved topic -> type name
@@ -150,6 +165,7 @@ class EpisodeRecorder(Node):
                 self._subscribe(resolved, STACK_TOPICS[rel])
             else:
                 self.wanted.append(resolved)
+        self.create_timer(TAKE_PERIOD, self._take_all)
         self.create_timer(0.05, self._housekeeping)
         self._last_graph = 0.0
         self.get_logger().info(
@@ -182,7 +198,26 @@ class EpisodeRecorder(Node):
         self.received.setdefault(topic, 0)
         self.subs[topic] = self.create_subscription(
             msg_class, topic, lambda data, info, t=topic: self._on_message(t, data, info),
-            self._sub_qos(topic, reliable), raw=True)
+            self._sub_qos(topic, reliable), raw=True, callback_group=self.taken_here)
+
+    def _take_all(self):
+        """Every message the readers hold: the latched topics first (every bag starts with
+        them), then step_feedback (it opens the episodes), then the rest."""
+        for topic, sub in sorted(self.subs.items(), key=lambda item: self._take_rank(item[0])):
+            self._take(topic, sub)
+
+    @staticmethod
+    def _take_rank(topic):
+        name = topic.rsplit('/', 1)[-1]
+        return 0 if name in LATCHED_TOPICS else 1 if name == 'step_feedback' else 2
+
+    def _take(self, topic, sub):
+        try:
+            with sub.handle:
+                while (taken := sub.handle.take_message(sub.msg_type, True)) is not None:
+                    self._on_message(topic, *taken)
+        except InvalidHandle:   # destroyed meanwhile
+            pass
 
     def _refresh_offered(self, topic):
         infos = self.get_publishers_info_by_topic(topic)
@@ -207,6 +242,7 @@ class EpisodeRecorder(Node):
                         and topic.rsplit('/', 1)[-1] not in LATCHED_TOPICS:
                     # A reliable reader cannot match a best-effort writer (ros2 bag adapts too).
                     self.get_logger().warn(f'{topic}: best-effort publisher, resubscribing')
+                    self._take(topic, sub)
                     self.destroy_subscription(sub)
                     self._subscribe(topic, self.types[topic], reliable=False)
         self._flush_held()
@@ -290,12 +326,21 @@ class EpisodeRecorder(Node):
             # one of a step_feedback that arrived earlier.
             self.held.append((now, stamp, topic, data))
             return
-        msg = deserialize_message(data, _import_type(type_name))
-        episode = int(msg.episode)
+        if type_name in STEP_TAGGED:    # at every step: read from the bytes
+            tags = episode_step(data)
+            if tags is None:    # too short for its type: filed by its arrival, like untagged
+                self.get_logger().warning(f'{topic}: a message too short for its type',
+                                          throttle_duration_sec=5.0)
+                self.held.append((now, stamp, topic, data))
+                return
+            episode, step = tags
+        else:                           # EpisodeSummary: once an episode
+            msg = deserialize_message(data, _import_type(type_name))
+            episode = int(msg.episode)
         self.last_episode = episode
         if type_name.endswith('/StepFeedback'):
-            self._check_loss(episode, int(msg.step))
-            self.feedback_stamps[(msg.header.stamp.sec, msg.header.stamp.nanosec)] = episode
+            self._check_loss(episode, step)
+            self.feedback_stamps[header_stamp(type_name, data)] = episode
             if len(self.feedback_stamps) > 4096:
                 del self.feedback_stamps[next(iter(self.feedback_stamps))]
             if episode != self.current_episode:
@@ -305,7 +350,7 @@ class EpisodeRecorder(Node):
             self.current_episode = episode
         self._route(topic, stamp, data, episode)
         if type_name.endswith('/StepFeedback'):
-            self.feedback_step[episode] = max(self.feedback_step.get(episode, -1), int(msg.step))
+            self.feedback_step[episode] = max(self.feedback_step.get(episode, -1), step)
         elif type_name.endswith('/EpisodeSummary'):
             self.summary_steps[episode] = int(msg.steps)
         else:

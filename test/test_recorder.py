@@ -394,3 +394,25 @@ def test_loss_counter_finds_holes_in_the_feedback_sequence():
     rec.last_feedback = None       # a recorder that first hears episode 7 at step 54
     rec._check_loss(7, 54)
     assert (rec.missed_steps, rec.missed_episodes) == (57, 2)
+
+
+def test_episode_step_and_stamp_are_read_from_the_bytes_as_deserialising_would():
+    """bag_common.episode_step / header_stamp (the recorder's per-step path) against rclpy's
+    own serialisation, for frame ids of every length modulo 4, and truncated bytes."""
+    from rclpy.serialization import serialize_message
+    from muscle_naf.bag_common import STEP_TAGGED, episode_step, header_stamp
+    from muscle_naf_msgs.msg import MuscleExcitation, StepFeedback
+    assert STEP_TAGGED == {'muscle_naf_msgs/msg/StepFeedback',
+                           'muscle_naf_msgs/msg/MuscleExcitation'}
+    for cls in (StepFeedback, MuscleExcitation):
+        type_name = f'muscle_naf_msgs/msg/{cls.__name__}'
+        for frame in ('', 'w', 'wo', 'wor', 'world', 'world_frame_13'):
+            msg = cls(episode=4_000_000_123, step=70_001, excitation=[0.5] * 6)
+            msg.header.frame_id = frame
+            msg.header.stamp.sec, msg.header.stamp.nanosec = -3, 999_999_999
+            data = serialize_message(msg)
+            assert episode_step(data) == (4_000_000_123, 70_001), (cls, frame)
+            assert header_stamp(type_name, data) == (-3, 999_999_999)
+            end = 4 + ((12 + len(frame) + 1 + 3) // 4) * 4 + 8   # where the two uint32s end
+            assert episode_step(data[:end]) == (4_000_000_123, 70_001)
+            assert episode_step(data[:end - 1]) is None and episode_step(data[:12]) is None
