@@ -22,7 +22,6 @@ joint_states, robot_description, skeleton_model and path markers (muscle_naf.sim
 """
 from __future__ import annotations
 
-import math
 import signal
 import time
 
@@ -48,6 +47,7 @@ from muscle_naf_msgs.msg import MuscleExcitation, MuscleLayout, StepFeedback
 from muscle_naf_msgs.srv import ResetEpisode
 from muscle_sim_node.layout import LayoutError, load_layout
 from muscle_sim_node.muscles import ExcitationError, validate_excitation
+from muscle_sim_node.requests import ControllerRequests
 from muscle_sim_node.task import MuscleTask
 from muscle_sim_node.trajectories import Trajectory, check_domain
 
@@ -162,7 +162,7 @@ class MuscleSimNode(Node):
         if self.tracking:
             self.create_subscription(PointStamped, 'target_command', self.on_target_command,
                                      VIEW_QOS)
-        self.pending_threshold = None
+        self.requests = ControllerRequests(self.task, self.tracking, self.bad_input.add)
 
         self.last_feedback: StepFeedback | None = None
         self.started = time.monotonic()
@@ -195,9 +195,7 @@ class MuscleSimNode(Node):
             self.publish_result(self.task.reset(trajectory, self.rng), ended)
             self.counts['episodes'] += 1
             return
-        if self.pending_threshold is not None:  # never change the rule mid-episode
-            self.task.set_success_threshold(self.pending_threshold)
-            self.pending_threshold = None
+        self.requests.before_episode()  # never change the rule mid-episode
         self.publish_result(self.task.reset(target, reset_point_mass=at_rest), ended)
         self.counts['episodes'] += 1
 
@@ -294,8 +292,8 @@ class MuscleSimNode(Node):
         if excitation is None:
             return
         if msg.success_threshold != 0.0:
-            self.request_threshold(msg.success_threshold)
-        self.request_share(msg.out_of_domain_share)
+            self.requests.threshold(msg.success_threshold)
+        self.requests.share(msg.out_of_domain_share)
         if self.mode == 'realtime':
             self.held_excitation = excitation
             return
@@ -314,27 +312,6 @@ class MuscleSimNode(Node):
             self.held_excitation = excitation
         else:
             self.advance(excitation)
-
-    def request_threshold(self, value: float):
-        # the controller's d_thres curriculum; applied from the next episode on
-        if not (math.isfinite(value) and 0.0 < value <= 1.0):
-            self.bad_input.add('rejected_threshold', f'success_threshold {value} not in (0, 1] m')
-            return
-        if self.tracking:   # no success threshold in tracking episodes
-            return
-        self.pending_threshold = None if value == self.task.layout.success_threshold else value
-
-    def request_share(self, value: float):
-        # the controller's share of targets beyond the domain; sampled from the next episode on
-        if getattr(self.task, 'out_of_domain_share', 0.0) == value:
-            return
-        if not (math.isfinite(value) and 0.0 <= value < 1.0) or self.tracking or \
-                not hasattr(self.task, 'out_of_domain_share'):
-            self.bad_input.add('rejected_out_of_domain_share',
-                               f'out_of_domain_share {value}: not in [0, 1) for a point-mass '
-                               'reaching task')
-            return
-        self.task.out_of_domain_share = float(value)
 
     def refuse_reset(self, response, problem: str, kind: str = 'rejected_reset_trajectory'):
         self.bad_input.add(kind, f'reset_episode: {problem}')
