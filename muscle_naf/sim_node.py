@@ -22,16 +22,13 @@ joint_states, robot_description, skeleton_model and path markers (muscle_naf.sim
 """
 from __future__ import annotations
 
-import signal
 import time
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, PoseStamped, Vector3
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import ColorRGBA, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
@@ -39,7 +36,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from muscle_naf.command_claim import UNTAGGED, CommandClaim
 from muscle_naf.ros_common import (FRAME_ID, LATCHED_QOS, STREAM_QOS, VIEW_QOS,
                                    ThrottledCounter, declare, from_point, is_finite_point,
-                                   on_parameter_change, sigterm_as_keyboard_interrupt,
+                                   on_parameter_change, run_node,
                                    to_point)
 from muscle_naf.sim_standard import SimulationStandard
 from muscle_naf.stack import TASKS, skeleton_source, tracking_source
@@ -463,6 +460,11 @@ class MuscleSimNode(Node):
         point.pose.position = to_point(r.point_mass)
         return MarkerArray(markers=[anchors, muscles, target, point])
 
+    executor_kind = 'single_threaded'
+
+    def shutdown(self):
+        self.publish_diagnostics()     # the final counts
+
     def publish_diagnostics(self):
         counts = {**self.counts, **self.bad_input.counts, 'claim_handovers': self.claim.handovers,
                   'simulation_state': self.standard.state_name}
@@ -477,33 +479,12 @@ class MuscleSimNode(Node):
         self.pub_diag.publish(msg)
 
 
-def main(args=None):
-    sigterm_as_keyboard_interrupt()
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = MuscleSimNode()
-        # The classic executor: with Jazzy's experimental EventsExecutor this node's service
-        # goes unanswered and Ctrl-C is ignored (the agent node, which has no service, uses it).
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (LayoutError, ValueError, ParameterException) as err:  # bad configuration: exit 2
-        print(f'muscle_sim_node: {err}', flush=True)
-        raise SystemExit(2)
-    except RuntimeError:
-        # rclpy's take raises once the context is shut down under it (a second signal
-        # during the spin's last wait): a normal stop, not a crash
-        if rclpy.ok():
-            raise
-    finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)   # a second signal: no traceback
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        if node is not None:
-            if rclpy.ok():  # after Ctrl-C the context is already shut down
-                node.publish_diagnostics()
-            node.destroy_node()
-        rclpy.try_shutdown()
+def main():
+    # The classic executor: the EventsExecutor has left this node's service unanswered.
+    # Signals only set a flag (muscle_naf.ros_common.run_node), so a second Ctrl-C during the
+    # shutdown cannot abort it.
+    run_node(MuscleSimNode, 'muscle_sim_node', lambda node: False,
+             errors=(LayoutError, ValueError, ParameterException))
 
 
 if __name__ == '__main__':

@@ -3,6 +3,7 @@ import json
 import math
 import signal
 import subprocess
+import time
 
 import numpy as np
 import pytest
@@ -250,3 +251,22 @@ def test_first_step_waits_for_feedback_subscribers(sim_factory, client):
     c.send(first.episode, 0, [0.3] * 6)
     c.wait_step(first.episode, 1)
     recorder.wait_step(first.episode, 1)
+
+
+@pytest.mark.parametrize('signals', [(signal.SIGINT, signal.SIGINT), (signal.SIGTERM,
+                                                                     signal.SIGINT)],
+                         ids=['SIGINT twice', 'SIGTERM then SIGINT'])
+def test_a_second_signal_during_shutdown_still_exits_0(sim_factory, client, signals):
+    """Impatient Ctrl-Cs (after a Ctrl-C or a supervisor's SIGTERM) all through the
+    simulator's shutdown: exit code 0, no traceback."""
+    proc = start_node('muscle_sim_node', '--params-file', str(CONFIG / 'point2d_6.yaml'))
+    c = client()
+    c.wait_ready()
+    proc.send_signal(signals[0])
+    deadline = time.monotonic() + 20
+    while proc.poll() is None and time.monotonic() < deadline:   # every moment of the shutdown
+        proc.send_signal(signals[1])
+        time.sleep(0.01)
+    out, _ = proc.communicate(timeout=20)
+    assert proc.returncode == 0, out
+    assert 'Traceback' not in out
