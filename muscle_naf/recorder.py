@@ -39,7 +39,7 @@ SPLIT_MODES = ('episode', 'episodes', 'run')
 # Topics whose messages carry their own episode number (field `episode`).
 PENDING_LIMIT = 10000  # untagged messages kept while no episode has been seen yet
 HOLD_S = 0.05  # untagged messages wait this long for the step_feedback they go with
-TAKE_PERIOD = 0.01  # s between takes of everything the readers hold (see TakenByTheRecorder)
+HOUSEKEEPING_PERIOD = 0.05  # s: take what the readers hold, attribute, flush, close
 # Reader history per recorded stream topic. DDS acknowledges a sample once it is in this
 # history, so the writer's depth does not protect a recorder that stalls (a bag closing, a
 # descheduled process): its own history must hold the backlog. 1000 lost 0.3 % of the
@@ -50,7 +50,7 @@ STREAM_DEPTH = 20000
 
 class TakenByTheRecorder(CallbackGroup):
     """The group of the recorded topics' subscriptions: no executor runs them. The
-    recorder takes whatever their readers hold every TAKE_PERIOD instead, which costs a
+    recorder takes whatever their readers hold at each housekeeping tick instead, which costs a
     fraction of the classic executor's wait-set rebuild per message (Jazzy's EventsExecutor
     fails on callbacks that take the MessageInfo, which the receive stamps come from)."""
 
@@ -165,8 +165,7 @@ class EpisodeRecorder(Node):
                 self._subscribe(resolved, STACK_TOPICS[rel])
             else:
                 self.wanted.append(resolved)
-        self.create_timer(TAKE_PERIOD, self._take_all)
-        self.create_timer(0.05, self._housekeeping)
+        self.create_timer(HOUSEKEEPING_PERIOD, self._housekeeping)
         self._last_graph = 0.0
         self.get_logger().info(
             f'recording {sorted(self.subs) + self.wanted} to {self.out_dir} '
@@ -226,6 +225,7 @@ class EpisodeRecorder(Node):
         return infos
 
     def _housekeeping(self):
+        self._take_all()
         now = time.monotonic()
         if now - self._last_graph > 1.0:
             self._last_graph = now
