@@ -480,7 +480,8 @@ class MuscleSimNode(Node):
 
 
 def main():
-    # The classic executor: the EventsExecutor has left this node's service unanswered.
+    # The classic executor: Jazzy's EventsExecutor raises 'Guard conditions not supported'
+    # on the one the standard simulation interfaces' action wakes the node with.
     # Signals only set a flag (muscle_naf.ros_common.run_node), so a second Ctrl-C during the
     # shutdown cannot abort it.
     run_node(MuscleSimNode, 'muscle_sim_node', lambda node: False,
