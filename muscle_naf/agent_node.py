@@ -16,20 +16,18 @@ after its run (muscle_naf.tracking_server.TrackServer)."""
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import os
 import pathlib
 import secrets
 import time
-from dataclasses import dataclass
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
-from std_msgs.msg import Header
 
+from muscle_naf.layout_pin import Link, layout_digest, layout_values
 from muscle_naf.tracking_server import (TrackServer, finish_tracking_evaluation,
                                        stream_observation)
 from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS, VIEW_QOS,
@@ -79,35 +77,6 @@ PARAMETERS = {  # name: (default, description, declare() options)
 # the in-process trainer's names where the concept is the same (naf_agent_node.plots reads both)
 EPISODE_COLUMNS = ['mode', 'namespace', 'episode', 'length', 'return', 'final_distance',
                    'success', 'total_steps']
-
-
-def layout_digest(msg: MuscleLayout) -> str:
-    """A layout's identity: its content without the header (stamps differ). Hashed from the
-    message's repr (every field, floats to the last bit), not from its CDR bytes, whose
-    alignment padding is not guaranteed to be zeroed."""
-    header, msg.header = msg.header, Header()
-    try:
-        return hashlib.sha256(repr(msg).encode()).hexdigest()[:16]
-    finally:
-        msg.header = header
-
-
-@dataclass
-class Link:
-    """The ROS side of one simulator (a namespace); its episode state is the driver's."""
-    index: int
-    namespace: str
-    publisher: object
-    summary_publisher: object
-    layout_topic: str = ''
-    layout: MuscleLayout | None = None      # the pinned layout
-    digest: str | None = None               # its layout_digest
-    mismatched: bool = False                # the simulator now presents another layout
-    layout_fresh: bool = False              # a layout arrived since the last feedback taken
-    last_episode: int = -1                  # the highest episode number taken from it
-    obs_box: tuple | None = None            # (low, high) of the target observation
-    last_sent: MuscleExcitation | None = None
-    tracking: object = None                 # a TrackingStream for a tracking simulator
 
 
 class NafAgentNode(Node):
@@ -222,18 +191,12 @@ class NafAgentNode(Node):
                                 'layout' if alone else '; from another publisher'))
             s.mismatched = s.mismatched or alone
             return
-        anchors = np.array([from_point(p) for p in msg.anchors], dtype=np.float64).reshape(-1, 3)
-        n = len(msg.muscle_names)
-        threshold = float(msg.success_threshold)
-        box = (from_point(msg.observation_min), from_point(msg.observation_max))
-        if not n or len(anchors) != n or msg.dimension not in (2, 3) or \
-                not np.all(np.isfinite(anchors)) or not 0.0 < threshold <= 1.0 or \
-                not (np.all(np.isfinite(box)) and np.all(box[0] < box[1])):
-            self.refused.add('refused_layout_malformed',
-                             f'{where}: {n} names, {len(anchors)} anchors, dimension '
-                             f'{msg.dimension}, success_threshold {threshold}, observation box '
-                             f'{box[0].tolist()}..{box[1].tolist()}')
+        values = layout_values(msg)
+        if isinstance(values, str):
+            self.refused.add('refused_layout_malformed', f'{where}: {values}')
             return
+        threshold, box = values
+        n = len(msg.muscle_names)
         if self.agent is not None and self.agent.act_dim != n:
             self.refused.add('refused_layout_muscles',
                              f'{where}: {n} muscles, the agent has {self.agent.act_dim}')
