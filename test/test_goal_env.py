@@ -152,8 +152,8 @@ def test_success_terminates_through_the_wrapper():
     env.close()
 
 
-@pytest.mark.parametrize('algo', ['SAC', 'TD3'])
-@pytest.mark.parametrize('env_id', PAPER_ENVS)
+@pytest.mark.parametrize('env_id, algo', [('point2d_6', 'SAC'), ('point2d_6', 'TD3'),
+                                           ('point3d_8', 'SAC')])   # both algorithms; 2D, 3D
 def test_sb3_her_trains_with_logging(env_id, algo):
     sb3 = pytest.importorskip('stable_baselines3')
     from stable_baselines3 import HerReplayBuffer

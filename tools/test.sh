@@ -29,7 +29,7 @@ set +e
 # launch_testing's pytest plugins (on the path with the ros2 CLI) do not load under the
 # pinned pytest: keep them out; the tests run `ros2 launch` itself.
 python -m pytest test/ -q -p no:cacheprovider -p no:launch_testing -p no:launch_ros \
-  --timeout=600 "$@"
+  --timeout=600 --durations=25 "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then
