@@ -30,9 +30,9 @@ from rclpy.node import Node
 from muscle_naf.layout_pin import Link, layout_digest, layout_values
 from muscle_naf.tracking_server import (TrackServer, finish_tracking_evaluation,
                                        stream_observation)
-from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STREAM_QOS, VIEW_QOS,
-                                   ThrottledCounter, declare, from_point, on_parameter_change,
-                                   run_node)
+from muscle_naf.ros_common import (EXECUTORS, FRAME_ID, LATCHED_QOS, STARTUP_WAIT_S,
+                                   STREAM_QOS, VIEW_QOS, ThrottledCounter, declare,
+                                   from_point, on_parameter_change, run_node)
 from muscle_naf_msgs.msg import EpisodeSummary, MuscleExcitation, MuscleLayout, StepFeedback
 from muscle_sim_node.task import hindsight_observation
 from naf_agent_node.agent import NAFAgent
@@ -63,9 +63,9 @@ PARAMETERS = {  # name: (default, description, declare() options)
                           {'low': 0.1, 'high': 3600.0}),
     'executor': ('events', 'rclpy executor.', {'choices': list(EXECUTORS)}),
     'excitation_subscribers': (1, 'Subscribers of each excitation topic (the simulator + '
-                               'recorders) to wait for, at most 10 s after start-up, before the '
-                               'first answer: a recorder started with the stack then has the '
-                               'first episode complete.', {'low': 0, 'high': 100}),
+                               f'recorders) to wait for, at most {STARTUP_WAIT_S:g} s after '
+                               'start-up, before the first answer: a recorder started with '
+                               'the stack then has the first episode complete.', {'low': 0, 'high': 100}),
     'serve': (False, 'After training and evaluation (evaluate mode: after the evaluation; at '
               'once with eval_episodes 0), stay up and serve track_trajectory goals '
               '(TrackTrajectory action, tracking simulators) until shutdown. Uses the '
@@ -272,12 +272,13 @@ class NafAgentNode(Node):
             return
         now = time.monotonic()
         self.driver.heard(s.index, now)
-        if self.driver.streams[s.index].episode < 0 and now - self.started < 10.0 and (
+        if self.driver.streams[s.index].episode < 0 and \
+                now - self.started < STARTUP_WAIT_S and (
                 s.publisher.get_subscription_count() < self.excitation_subscribers
                 or any(o.layout is None for o in self.links)):
             # Not everyone listens yet, or not every simulator is up (one that starts late
             # would get only a small share of a short run): the simulator republishes the
-            # feedback, and after 10 s the agent starts with whoever is there.
+            # feedback, and after STARTUP_WAIT_S the agent starts with whoever is there.
             return
         # taken from here on: what the restart check above compares with
         s.layout_fresh = False

@@ -36,7 +36,6 @@ from muscle_naf.bag_common import (EPISODE_TAGGED, LATCHED_TOPICS, SKELETON_TOPI
 from muscle_naf.bag_storage import BagSink, FileSyncer
 
 SPLIT_MODES = ('episode', 'episodes', 'run')
-# Topics whose messages carry their own episode number (field `episode`).
 PENDING_LIMIT = 10000  # untagged messages kept while no episode has been seen yet
 HOLD_S = 0.05  # untagged messages wait this long for the step_feedback they go with
 HOUSEKEEPING_PERIOD = 0.05  # s: take what the readers hold, attribute, flush, close

@@ -68,6 +68,9 @@ def on_parameter_change(node, setters: dict):
 
 
 EXECUTORS = ('events', 'single_threaded')
+# The longest start-up wait of a node for the readers it is told to expect (the simulator's
+# feedback_subscribers, the agent's excitation_subscribers); after it, it goes on regardless.
+STARTUP_WAIT_S = 10.0
 
 
 def make_executor(kind: str):

@@ -34,10 +34,9 @@ from std_msgs.msg import ColorRGBA, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
 from muscle_naf.command_claim import UNTAGGED, CommandClaim
-from muscle_naf.ros_common import (FRAME_ID, LATCHED_QOS, STREAM_QOS, VIEW_QOS,
-                                   ThrottledCounter, declare, from_point, is_finite_point,
-                                   on_parameter_change, run_node,
-                                   to_point)
+from muscle_naf.ros_common import (FRAME_ID, LATCHED_QOS, STARTUP_WAIT_S, STREAM_QOS,
+                                   VIEW_QOS, ThrottledCounter, declare, from_point,
+                                   is_finite_point, on_parameter_change, run_node, to_point)
 from muscle_naf.sim_standard import SimulationStandard
 from muscle_naf.stack import TASKS, skeleton_source, tracking_source
 from muscle_naf_msgs.msg import MuscleExcitation, MuscleLayout, StepFeedback
@@ -47,9 +46,6 @@ from muscle_sim_node.muscles import ExcitationError, validate_excitation
 from muscle_sim_node.requests import ControllerRequests
 from muscle_sim_node.task import MuscleTask
 from muscle_sim_node.trajectories import Trajectory, check_domain
-
-
-LISTEN_WAIT_S = 10.0   # the longest start-up wait for feedback_subscribers
 
 
 class MuscleSimNode(Node):
@@ -88,7 +84,7 @@ class MuscleSimNode(Node):
         self.feedback_subscribers = declare(
             self, 'feedback_subscribers', 0,
             'Readers of step_feedback (controller + recorders) to wait for, at most '
-            f'{LISTEN_WAIT_S:g} s after start-up, before the first step: a recorder started '
+            f'{STARTUP_WAIT_S:g} s after start-up, before the first step: a recorder started '
             'with the stack then has the first episode whole. 0: do not wait.', low=0, high=100)
         self.realtime_factor = declare(self, 'realtime_factor', 1.0,
                                        'Realtime mode: simulated seconds per wall second.',
@@ -202,7 +198,7 @@ class MuscleSimNode(Node):
         which only holds it."""
         if self.awaiting_listeners():
             # dropped, not held: the match republishes the step-0 feedback and the controller
-            # answers it again (after LISTEN_WAIT_S the first step goes ahead regardless)
+            # answers it again (after STARTUP_WAIT_S the first step goes ahead regardless)
             self.counts['awaiting_listeners'] = self.counts.get('awaiting_listeners', 0) + 1
             return
         self.held_excitation = excitation
@@ -211,7 +207,7 @@ class MuscleSimNode(Node):
 
     def awaiting_listeners(self) -> bool:
         return (self.counts['steps'] == 0
-                and time.monotonic() - self.started < LISTEN_WAIT_S
+                and time.monotonic() - self.started < STARTUP_WAIT_S
                 and self.pub_feedback.get_subscription_count() < self.feedback_subscribers)
 
     def step_held(self):
