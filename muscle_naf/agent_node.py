@@ -65,7 +65,8 @@ PARAMETERS = {  # name: (default, description, declare() options)
     'excitation_subscribers': (1, 'Subscribers of each excitation topic (the simulator + '
                                f'recorders) to wait for, at most {STARTUP_WAIT_S:g} s after '
                                'start-up, before the first answer: a recorder started with '
-                               'the stack then has the first episode complete.', {'low': 0, 'high': 100}),
+                               'the stack then has the first episode complete.',
+                               {'low': 0, 'high': 100}),
     'serve': (False, 'After training and evaluation (evaluate mode: after the evaluation; at '
               'once with eval_episodes 0), stay up and serve track_trajectory goals '
               '(TrackTrajectory action, tracking simulators) until shutdown. Uses the '
