@@ -21,9 +21,8 @@ STACK_TOPICS = {
     'muscle_layout': 'muscle_naf_msgs/msg/MuscleLayout',
     'muscle_markers': 'visualization_msgs/msg/MarkerArray',
 }
-# Published only by a simulator running a skeleton model (docs/SKELETON.md, section ROS). In the
-# recorder's default topics too, but subscribed once they appear in the ROS graph, so that a
-# point-mass run's recorder has exactly the subscriptions of STACK_TOPICS.
+# Published only by a simulator running a skeleton model (docs/SKELETON.md, section ROS); in
+# the recorder's default topics too (a point-mass run leaves them empty: no bag lists them).
 SKELETON_TOPICS = {
     'joint_states': 'sensor_msgs/msg/JointState',
     'robot_description': 'std_msgs/msg/String',

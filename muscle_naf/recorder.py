@@ -157,11 +157,16 @@ class EpisodeRecorder(Node):
         self.stop_stamp = None  # set by the signal handler (time.time_ns())
         self.after_stop = set()
 
-        for topic in topics:
+        # The stack's own topics (their types are known) are subscribed now, step_feedback
+        # last: a participant announces its readers in order, so a simulator that sees this
+        # reader (its start gate, feedback_subscribers) already sees the others, and its first
+        # step reaches every one. Other topics are subscribed once they appear in the graph.
+        known = {**STACK_TOPICS, **SKELETON_TOPICS}
+        for topic in sorted(topics, key=lambda t: t.rsplit('/', 1)[-1] == 'step_feedback'):
             resolved = self.resolve_topic_name(topic)
             rel = topic.rsplit('/', 1)[-1]
-            if rel in STACK_TOPICS:
-                self._subscribe(resolved, STACK_TOPICS[rel])
+            if rel in known:
+                self._subscribe(resolved, known[rel])
             else:
                 self.wanted.append(resolved)
         self.create_timer(HOUSEKEEPING_PERIOD, self._housekeeping)

@@ -5,7 +5,8 @@ when its `env` names one (muscle_naf.stack.skeleton_source); this module builds 
 what only a skeleton has, all relative topic names, frame world:
 
 - `joint_states` (sensor_msgs/JointState, every step while it has a subscriber, stamped like
-  the step's StepFeedback): the model's joint names, q (rad), qd (rad/s), effort = the
+  the step's StepFeedback; the latest state, if skipped for want of one, goes to the first
+  reader that matches): the model's joint names, q (rad), qd (rad/s), effort = the
   muscles' joint torques (N m);
 - `robot_description` (std_msgs/String, transient-local, as robot_state_publisher offers it):
   the URDF of muscle_sim_node/skeleton/urdf.py, so robot_state_publisher + RViz's RobotModel
@@ -22,6 +23,7 @@ import pathlib
 
 import numpy as np
 from geometry_msgs.msg import Vector3
+from rclpy.event_handler import PublisherEventCallbacks
 from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA, String
 from visualization_msgs.msg import Marker, MarkerArray
@@ -139,7 +141,10 @@ class SkeletonOutputs:
     def __init__(self, node, sim: SkeletonSim):
         self.node, self.sim = node, sim
         self.joint_names = sim.model.joint_names
-        self.pub_joints = node.create_publisher(JointState, 'joint_states', STREAM_QOS)
+        self.pub_joints = node.create_publisher(
+            JointState, 'joint_states', STREAM_QOS,
+            event_callbacks=PublisherEventCallbacks(matched=self.on_joints_matched))
+        self.unsent = None  # (result, stamp) of the latest state, skipped for want of readers
         self.pub_urdf = node.create_publisher(String, 'robot_description', LATCHED_QOS)
         self.pub_model = node.create_publisher(SkeletonModel, 'skeleton_model', LATCHED_QOS)
         self.pub_urdf.publish(String(data=model_urdf(sim.model)))
@@ -152,8 +157,18 @@ class SkeletonOutputs:
         """joint_states of result r (the latest), when someone listens: the torques cost a
         pass of the paths."""
         if self.pub_joints.get_subscription_count() > 0:
+            self.unsent = None
             self.pub_joints.publish(joint_state_message(self.joint_names, r,
                                                         self.sim.joint_torques(), stamp))
+        else:
+            self.unsent = (r, stamp)
+
+    def on_joints_matched(self, info):
+        """The first reader gets the latest state if it was skipped: the step-0 state of a
+        lock-step run, published before anyone listened (its feedback is republished on match
+        too), so a recorder has the joint state of every step it has the feedback of."""
+        if info.current_count_change > 0 and self.unsent is not None:
+            self.publish_state(*self.unsent)
 
     def markers(self, r, stamp) -> MarkerArray:
         return markers(self.sim, r, stamp)

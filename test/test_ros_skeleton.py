@@ -219,12 +219,11 @@ def test_the_recorded_bag_holds_the_arm_and_bag_report_reads_it(trained, tmp_pat
     assert all(list(j.name) == list(model.joint_names) and
                np.all(np.isfinite(np.concatenate([j.position, j.velocity, j.effort])))
                for j in joints)
-    # one joint state per step, stamped like its StepFeedback, from when the recorder has
-    # subscribed (it takes skeleton topics up once they appear in the graph, polled each 1 s)
+    # one joint state per step, stamped like its StepFeedback, the step-0 state too (published
+    # before the recorder listened, sent again when it matched)
     stamps = [(j.header.stamp.sec, j.header.stamp.nanosec) for j in joints]
-    assert set(stamps) <= steps and len(set(stamps)) == len(stamps)
-    since = [s for s in steps if s >= min(stamps)]
-    assert len(stamps) >= 0.95 * len(since), (len(stamps), len(since), len(steps))
+    assert len(set(stamps)) == len(stamps)
+    assert set(stamps) == steps, (len(stamps), len(steps), min(steps) in stamps)
     res = subprocess.run([sys.executable, '-m', 'muscle_naf.bag_report', str(run / 'bags'),
                           '--out', str(tmp_path)], env=ros_env(), capture_output=True,
                          text=True, timeout=120)
