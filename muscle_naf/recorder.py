@@ -11,7 +11,6 @@ See docs/RECORDING.md for the episode attribution rules, late-join and loss figu
 """
 from __future__ import annotations
 
-import bisect
 import datetime
 import pathlib
 import signal
@@ -34,6 +33,7 @@ from muscle_naf.bag_common import (EPISODE_TAGGED, LATCHED_TOPICS, SKELETON_TOPI
                                    build_typestore, header_stamp,
                                    import_type as _import_type, rclpy_qos_to_rosbags)
 from muscle_naf.bag_storage import BagSink, FileSyncer
+from muscle_naf.episode_ledger import EpisodeLedger
 
 SPLIT_MODES = ('episode', 'episodes', 'run')
 PENDING_LIMIT = 10000  # untagged messages kept while no episode has been seen yet
@@ -137,20 +137,8 @@ class EpisodeRecorder(Node):
         self.bags: OrderedDict = OrderedDict()  # key -> BagSink (open)
         self.closed = []        # (path, count) of closed bags
         self.pending = []       # untagged messages before the first episode
-        self.current_episode = None  # from step_feedback
-        self.episode_starts = []     # (receive stamp, episode) of each episode's first feedback
-        self.last_episode = None     # from any episode-tagged message
-        self.feedback_stamps = {}    # StepFeedback header stamp -> episode (recent ones)
-        # Loss detection: the feedback of an episode counts its steps 0, 1, 2, ... and the
-        # episodes count 0, 1, 2, ...; a hole means the recorder (or DDS) lost messages.
-        self.last_feedback = None    # (episode, step) of the newest StepFeedback
-        self.missed_steps = 0        # feedback steps missing inside the episodes seen
-        self.missed_episodes = 0     # whole episodes of which no feedback arrived
-        # Completion of an episode: the summary's step count and the last feedback step seen.
-        # A bag closes soon after its last episode is complete; the topics' queues are taken
-        # in no fixed order, so a summary can come in while feedback is still queued.
-        self.summary_steps = {}      # episode -> EpisodeSummary.steps
-        self.feedback_step = {}      # episode -> highest StepFeedback.step recorded
+        self.ledger = EpisodeLedger()  # attribution, completion, loss (a bag closes soon
+        #                                after its last episode is complete)
         self.held = deque()          # untagged messages waiting for attribution
         self.callbacks = 0
         self.last_callback = {}  # resolved topic -> monotonic time of its last callback
@@ -341,28 +329,17 @@ class EpisodeRecorder(Node):
         else:                           # EpisodeSummary: once an episode
             msg = deserialize_message(data, _import_type(type_name))
             episode = int(msg.episode)
-        self.last_episode = episode
-        if type_name.endswith('/StepFeedback'):
-            self._check_loss(episode, step)
-            self.feedback_stamps[header_stamp(type_name, data)] = episode
-            if len(self.feedback_stamps) > 4096:
-                del self.feedback_stamps[next(iter(self.feedback_stamps))]
-            if episode != self.current_episode:
-                self.episode_starts.append((stamp, episode))
-                self.episode_starts.sort()
-                del self.episode_starts[:-64]
-            self.current_episode = episode
-        self._route(topic, stamp, data, episode)
-        if type_name.endswith('/StepFeedback'):
-            self.feedback_step[episode] = max(self.feedback_step.get(episode, -1), step)
-        elif type_name.endswith('/EpisodeSummary'):
-            self.summary_steps[episode] = int(msg.steps)
+        ledger, kind = self.ledger, type_name.rsplit('/', 1)[-1]
+        if kind == 'StepFeedback':
+            warning = ledger.feedback(episode, step, stamp, header_stamp(type_name, data))
+            if warning:
+                self.get_logger().warning(warning, throttle_duration_sec=5.0)
+        elif kind == 'EpisodeSummary':
+            ledger.summary(episode, int(msg.steps))
         else:
-            return
-        for table in (self.feedback_step, self.summary_steps):   # bounded: recent episodes
-            if len(table) > 4096:
-                del table[next(iter(table))]
-        if self.feedback_step.get(episode, -1) >= self.summary_steps.get(episode, 2**32):
+            ledger.last_episode = episode
+        self._route(topic, stamp, data, episode)
+        if kind in ('StepFeedback', 'EpisodeSummary') and ledger.complete(episode):
             bag = self.bags.get(self._key(episode))
             if bag is None:
                 return
@@ -372,27 +349,6 @@ class EpisodeRecorder(Node):
                     self.split == 'episodes' and episode % self.per_bag == self.per_bag - 1):
                 bag.summarized = True
 
-    def _check_loss(self, episode: int, step: int):
-        last = self.last_feedback
-        self.last_feedback = (episode, step)
-        before = self.missed_steps + self.missed_episodes
-        if last is None or episode < last[0]:
-            # the first one, or the simulator restarted: the steps of this episode before it
-            # are missing from its bag (earlier episodes may predate this recorder)
-            self.missed_steps += step
-        elif episode == last[0]:
-            self.missed_steps += max(0, step - last[1] - 1)   # a repeat (same step) is no loss
-        else:
-            self.missed_episodes += episode - last[0] - 1
-            self.missed_steps += step                          # its steps before this one
-        if self.missed_steps + self.missed_episodes > before:
-            self.get_logger().warning(
-                f'step_feedback lost before episode {episode} step {step} (so far '
-                f'{self.missed_steps} steps, {self.missed_episodes} whole episodes): '
-                + ('the recorder joined after the episode began' if last is None else
-                   'the recorder falls behind, try a coarser split'),
-                throttle_duration_sec=5.0)
-
     def _flush_held(self, force=False):
         """Attribute and write the untagged messages held for at least HOLD_S."""
         limit = time.monotonic() - HOLD_S
@@ -401,21 +357,8 @@ class EpisodeRecorder(Node):
             self._route(topic, stamp, data, self._episode_of_untagged(topic, stamp, data))
 
     def _episode_of_untagged(self, topic, stamp, data):
-        """Episode of a message without an episode field.
-
-        1. Its header stamp equals a StepFeedback's (the simulator stamps the poses and
-           markers of a step like the step's feedback): that feedback's episode.
-        2. Else the episode whose first StepFeedback was received last before it.
-        """
-        header = header_stamp(self.types[topic], data, self.header_first)
-        if header is not None and header in self.feedback_stamps:
-            return self.feedback_stamps[header]
-        i = bisect.bisect_right(self.episode_starts, (stamp, 2**32))
-        if i:
-            return self.episode_starts[i - 1][1]
-        if self.episode_starts:  # before the first episode start seen: the first episode
-            return self.episode_starts[0][1]
-        return self.last_episode  # None: no episode number seen yet
+        return self.ledger.episode_of(
+            stamp, header_stamp(self.types[topic], data, self.header_first))
 
     def _route(self, topic, stamp, data, episode):
         if episode is None and self.split != 'run':
@@ -468,16 +411,16 @@ class EpisodeRecorder(Node):
         self.get_logger().info(
             f'recorder stopped: {total} messages received, {len(self.closed)} bags closed; '
             f'received per topic: {dict(sorted(self.received.items()))}; step_feedback lost: '
-            f'{self.missed_steps} steps, {self.missed_episodes} whole episodes')
+            f'{self.ledger.missed_steps} steps, {self.ledger.missed_episodes} whole episodes')
 
     def drain(self, executor, max_seconds=2.0, idle_seconds=0.5):
         """After a stop signal: take what the middleware already holds, then return.
 
         A topic is done when it delivered a message received after the signal (its reader
         queue is ordered, so everything received before was taken) or has been quiet for
-        idle_seconds; returns when every topic is done, or after max_seconds. idle_seconds
-        was 0.1 s until a publisher descheduled on a loaded 2-core machine paused that long
-        right at the signal and 19 messages it had already published were lost.
+        idle_seconds; returns when every topic is done, or after max_seconds. A publisher
+        descheduled on a loaded 2-core machine can pause for a few tenths of a second right
+        at the signal, hence the default of 0.5 s.
         """
         start = time.monotonic()
         deadline = start + max_seconds

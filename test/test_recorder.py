@@ -368,32 +368,51 @@ def test_best_effort_publisher_is_recorded(tmp_path):
 
 
 def test_loss_counter_finds_holes_in_the_feedback_sequence():
-    """EpisodeRecorder._check_loss on its own (no ROS graph needed): holes in the step or
-    episode sequence count as lost, and so do the steps of the first episode seen before its
-    first feedback (its bag lacks them); repeats and simulator restarts do not."""
-    from muscle_naf.recorder import EpisodeRecorder
+    """EpisodeLedger (no ROS): holes in the step or episode sequence count as lost, and so do
+    the steps of the first episode seen before its first feedback (its bag lacks them);
+    repeats and simulator restarts do not."""
+    from muscle_naf.episode_ledger import EpisodeLedger
+    led = EpisodeLedger()
+    warnings = []
 
-    class Log:
-        warnings = []
-
-        def warning(self, text, **_):
-            self.warnings.append(text)
-    rec = EpisodeRecorder.__new__(EpisodeRecorder)
-    rec.last_feedback, rec.missed_steps, rec.missed_episodes = None, 0, 0
-    log = Log()
-    rec.get_logger = lambda: log
+    def feed(episode, step):
+        warnings.append(led.feedback(episode, step, stamp=len(warnings), header=(0, len(warnings))))
     for episode, step in [(0, 0), (0, 1), (0, 1), (0, 2), (1, 0), (1, 1)]:  # a repeat: fine
-        rec._check_loss(episode, step)
-    assert (rec.missed_steps, rec.missed_episodes) == (0, 0) and not log.warnings
-    rec._check_loss(1, 4)          # steps 2 and 3 lost
-    rec._check_loss(4, 1)          # episodes 2 and 3 lost, and step 0 of episode 4
-    assert (rec.missed_steps, rec.missed_episodes) == (3, 2) and log.warnings
-    rec._check_loss(0, 0)          # the simulator restarted: counting starts again
-    rec._check_loss(0, 1)
-    assert (rec.missed_steps, rec.missed_episodes) == (3, 2)
-    rec.last_feedback = None       # a recorder that first hears episode 7 at step 54
-    rec._check_loss(7, 54)
-    assert (rec.missed_steps, rec.missed_episodes) == (57, 2)
+        feed(episode, step)
+    assert (led.missed_steps, led.missed_episodes) == (0, 0) and not any(warnings)
+    feed(1, 4)          # steps 2 and 3 lost
+    feed(4, 1)          # episodes 2 and 3 lost, and step 0 of episode 4
+    assert (led.missed_steps, led.missed_episodes) == (3, 2)
+    assert 'falls behind' in warnings[-1] and warnings[-2]
+    feed(0, 0)          # the simulator restarted: counting starts again
+    feed(0, 1)
+    assert (led.missed_steps, led.missed_episodes) == (3, 2) and not any(warnings[-2:])
+    late = EpisodeLedger()   # a recorder that first hears episode 7 at step 54
+    assert 'joined after' in late.feedback(7, 54, stamp=0, header=(0, 0))
+    assert (late.missed_steps, late.missed_episodes) == (54, 0)
+
+
+def test_ledger_attributes_untagged_messages_and_sees_episodes_complete():
+    """EpisodeLedger.episode_of: a header stamp equal to a feedback's gives that feedback's
+    episode, else the receive stamp files it under the episode that started last before it;
+    complete() needs both the summary and the feedback of the last step, in either order."""
+    from muscle_naf.episode_ledger import EpisodeLedger
+    led = EpisodeLedger()
+    assert led.episode_of(5, None) is None
+    for step, t in enumerate((10, 20, 30)):
+        led.feedback(0, step, stamp=t, header=(1, t))
+    led.feedback(1, 0, stamp=40, header=(1, 40))
+    assert led.episode_of(45, (1, 20)) == 0      # a pose of episode 0's step 1, late
+    assert led.episode_of(45, (9, 9)) == 1       # unknown header: by arrival
+    assert led.episode_of(35, None) == 0
+    assert led.episode_of(5, None) == 0          # before the first start seen
+    assert not led.complete(0)
+    led.summary(0, 2)
+    assert led.complete(0) and not led.complete(1)
+    led.summary(1, 1)                            # the summary first, then the last feedback
+    assert not led.complete(1)
+    led.feedback(1, 1, stamp=50, header=(1, 50))
+    assert led.complete(1)
 
 
 def test_episode_step_and_stamp_are_read_from_the_bytes_as_deserialising_would():
