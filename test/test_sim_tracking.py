@@ -1,8 +1,8 @@
 """Activation dynamics (exact integration, time constants, inverse, the layout key, paper layouts
 unchanged bit for bit) and the tracking task / Gymnasium envs (check_env, start at rest on the
 first point, P never reset along the way, episode length, observation layout, reward)."""
-import hashlib
-import platform
+import json
+import pathlib
 import warnings
 
 import gymnasium as gym
@@ -89,36 +89,42 @@ def test_layout_key():
     assert load_layout('point2d_6').activation_dynamics is None
 
 
-#: sha256 (first 16 hex digits) of two 25-step random-excitation episodes per paper layout
-#: (positions, forces, rewards, distances, final velocity and energy), recorded with the code
-#: before activation dynamics existed (x86_64 Linux, numpy 2.4, pybullet wheels of 2025-01).
-BEFORE = {'point2d_6': '6a211fa4ffc02c05', 'point2d_14': '9dfe9a247bd4d1cf',
-          'point2d_24': 'bded4238e77fffbe', 'point3d_8': '1cb704837549e601'}
+#: Moments (sums, sums of squares, step-weighted sums) of two 25-step random-excitation
+#: episodes per paper layout (positions, forces, rewards, distances), then the final velocity
+#: and energy: the paper layouts' physics as it was before activation dynamics existed.
+#: Compared to 1e-9, not bit for bit: numpy's BLAS picks its kernels by CPU, and they differ
+#: in the last bits (~1e-13 here).
+REFERENCE = pathlib.Path(__file__).with_name('data') / 'paper_layout_episodes.json'
 
 
-def _fingerprint(name, **overrides):
+def _moments(name, **overrides):
     task = MuscleTask(load_layout(name, **overrides), seed=0)
-    rng, h = np.random.default_rng(1), hashlib.sha256()
+    rng, rows = np.random.default_rng(1), []
     for _ in range(2):
         r = task.reset()
         for _ in range(25):
             if r.done:
                 r = task.reset()
             r = task.step(rng.uniform(0, 1, task.num_muscles))
-            h.update(np.concatenate([r.point_mass, r.muscle_force,
-                                     [r.reward, r.distance]]).tobytes())
-    h.update(np.concatenate([task.world.velocity, [task.world.energy()]]).tobytes())
-    assert np.array_equal(r.activation, r.excitation)       # off: activation = excitation
+            rows.append(np.concatenate([r.point_mass, r.muscle_force, [r.reward, r.distance]]))
+    if not task.layout.activation_dynamics:
+        assert np.array_equal(r.activation, r.excitation)    # off: activation = excitation
+    x = np.array(rows)
+    out = np.concatenate([x.sum(0), (x ** 2).sum(0), np.arange(len(x)) @ x,
+                          task.world.velocity, [task.world.energy()]])
     task.close()
-    return h.hexdigest()[:16]
+    return out
 
 
 @pytest.mark.parametrize('name', PAPER_ENVS)
-def test_paper_layouts_bit_identical_with_activation_off(name):
-    got = _fingerprint(name)
-    assert got == _fingerprint(name, activation_dynamics=False)
-    if platform.machine() == 'x86_64':
-        assert got == BEFORE[name]
+def test_paper_layouts_unchanged_with_activation_off(name):
+    got = _moments(name)
+    assert np.array_equal(got, _moments(name, activation_dynamics=False))
+    reference = np.array(json.loads(REFERENCE.read_text())[name])
+    assert np.allclose(got, reference, rtol=1e-9, atol=1e-9)
+    # the comparison sees a change of the physics: activation dynamics on
+    assert not np.allclose(_moments(name, activation_dynamics=True), reference,
+                           rtol=1e-3, atol=1e-3)
 
 
 def test_activation_on_forces_from_activations():
