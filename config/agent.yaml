@@ -76,9 +76,9 @@ run:
                             # backward cpp it runs on the other core meanwhile. Same results
                             # (test_naf_kernel.py); the ROS node updates in its own callbacks
   num_threads: 1
-  flush_denormal: true      # the thread that runs updates computes with denormal floats
-                            # (|x| < 1.2e-38) flushed to zero (torch.set_flush_denormal). Why:
-                            # Adam's second moments of near-dead weights decay into denormals,
-                            # which x86 computes ~100x slower (the fused Adam step: ~170
-                            # instead of ~20 us, docs/RESULTS.md). Per thread, whole thread
+  flush_denormal: true      # updates compute with denormal floats (|x| < 1.2e-38) flushed
+                            # to zero (torch.set_flush_denormal), the calling thread's mode
+                            # restored after. Why: Adam's second moments of near-dead weights
+                            # decay into denormals, which x86 computes ~100x slower (the fused
+                            # Adam step: ~170 instead of ~20 us, docs/RESULTS.md)
   log_interval: 250

@@ -21,8 +21,10 @@ line.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import pathlib
+import sys
 import threading
 import warnings
 
@@ -36,6 +38,27 @@ from .curriculum import ThresholdCurriculum
 from .networks import NAFNet, NumpyMLP, hard_update, l_factors, l_matrix
 from .optimiser import GuardedAdam, NonFiniteError, check_finite
 from .replay import DualReplay
+
+
+def flushing_now() -> bool:
+    """Whether this thread's CPU flushes denormal results to zero."""
+    tiny = sys.float_info.min
+    return tiny / 2 == 0.0
+
+
+@contextlib.contextmanager
+def flushing_denormals(enabled: bool):
+    """Denormal floats flushed to zero inside (config flush_denormal: Adam's second moments of
+    near-dead weights decay into denormals, ~8x slower in the fused Adam step). The mode is the
+    thread's, so the caller's is restored after: its own numerics are left as they were."""
+    if not enabled or flushing_now():
+        yield
+        return
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
 
 
 class NAFAgent:
@@ -228,10 +251,11 @@ class NAFAgent:
             return None
         self._thread_setup()
         idx, pair_idx = self.replay.sample(self._srng, self.config.batch_size)
-        if self._kernel is not None:    # the whole update in C++ (GIL released)
-            return self._kernel_result(self._kernel.update(*self._kernel_args(idx, pair_idx)),
-                                       pair_idx is not None)
-        return self._autograd_update(idx, pair_idx)
+        with flushing_denormals(self.config.flush_denormal):
+            if self._kernel is not None:    # the whole update in C++ (GIL released)
+                return self._kernel_result(
+                    self._kernel.update(*self._kernel_args(idx, pair_idx)), pair_idx is not None)
+            return self._autograd_update(idx, pair_idx)
 
     def _autograd_update(self, idx, pair_idx) -> dict:
         """objective.losses differentiated by autograd, then the guarded Adam step."""
@@ -303,14 +327,12 @@ class NAFAgent:
         self._pending = ('done', result)
 
     def _thread_setup(self):
-        """Per-thread CPU state, set in whichever thread updates (the node's executor thread,
-        a trainer's). The denormal mode is per thread (config flush_denormal), and so is
-        OpenMP's thread count: a new thread would run every matmul on as many threads as
-        cores, ~2x slower at these sizes. (The C++ kernel's own thread sets both itself.)"""
+        """OpenMP's thread count, per thread, set in whichever thread updates (the node's
+        executor thread, a trainer's): a new thread would run every matmul on as many threads
+        as cores, ~2x slower at these sizes. (The C++ kernel's own thread sets it, and the
+        denormal mode, itself.)"""
         if self._setup_thread != threading.get_ident():
             torch.set_num_threads(self.config.num_threads)
-            if self.config.flush_denormal:
-                torch.set_flush_denormal(True)
             self._setup_thread = threading.get_ident()
 
     def _where(self) -> str:

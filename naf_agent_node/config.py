@@ -97,7 +97,7 @@ class AgentConfig:
                                      # (update_begin/end; same results; with backward='cpp' it
                                      # runs on the other core meanwhile)
     num_threads: int = 1                        # torch.set_num_threads
-    flush_denormal: bool = True                 # flush-to-zero CPU mode in the updating thread
+    flush_denormal: bool = True                 # flush-to-zero CPU mode during updates
     log_interval: int = 250                     # env steps between progress-bar refreshes
 
     # ------------------------------------------------------------------

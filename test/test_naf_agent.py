@@ -157,24 +157,39 @@ def test_nan_guard_leaves_weights_intact(tmp_path):
 
 
 @pytest.mark.parametrize('flush', [True, False])
-def test_flush_denormal_is_set_in_the_thread_that_updates(flush):
-    """Denormal Adam moments make the fused Adam step ~8x slower (config/agent.yaml). The CPU
-    mode is per thread (a new thread inherits its creator's), so it is set by update()."""
-    seen = {}
+@pytest.mark.parametrize('use_kernel', [True, False])
+def test_updates_flush_denormals_and_leave_the_callers_mode_as_it_was(flush, use_kernel,
+                                                                      monkeypatch):
+    """Denormal Adam moments make the fused Adam step ~8x slower (config/agent.yaml): update()
+    flushes them to zero while it runs, and restores the calling thread's mode after (the CPU
+    mode is per thread: the caller's own numerics, e.g. hypothesis's subnormal floats, stay
+    as they were)."""
+    from naf_agent_node import agent as agent_module
+    seen = {'during': []}
+    inner = agent_module.NAFAgent._kernel_result if use_kernel else \
+        agent_module.NAFAgent._autograd_update
+
+    def spy(self, *args):
+        seen['during'].append(agent_module.flushing_now())
+        return inner(self, *args)
+    monkeypatch.setattr(agent_module.NAFAgent,
+                        '_kernel_result' if use_kernel else '_autograd_update', spy)
 
     def worker():
         torch.set_flush_denormal(False)
-        ag = NAFAgent(3, 2, AgentConfig(warmup_steps=4, batch_size=4, flush_denormal=flush))
+        ag = NAFAgent(3, 2, AgentConfig(warmup_steps=4, batch_size=4, flush_denormal=flush,
+                                        backward='cpp' if use_kernel else 'autograd'))
         _fill(ag, 12, episode_len=4)
         seen['updates'] = ag.updates
+        seen['after'] = agent_module.flushing_now()
         seen['tiny'] = (torch.tensor([1e-39]) * 1.0).item()
 
     t = threading.Thread(target=worker)
     t.start()
     t.join()
-    assert seen['updates'] > 0
-    assert (seen['tiny'] == 0.0) == flush
-    assert flush or seen['tiny'] == pytest.approx(1e-39, rel=1e-3)
+    assert seen['updates'] > 0 and len(seen['during']) == seen['updates']
+    assert all(d == flush for d in seen['during'])
+    assert not seen['after'] and seen['tiny'] == pytest.approx(1e-39, rel=1e-3)
 
 
 def test_curriculum_shrinks_threshold():
