@@ -108,16 +108,54 @@ def buffer_episodes(checkpoint, lengths):
     return out, st
 
 
+class FeedbackWatcher:
+    """The simulator's step_feedback as a passive reader sees it (this process's domain)."""
+
+    def __init__(self):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node as RosNode
+        ros_env()   # this process's ROS_DOMAIN_ID, before rclpy reads it
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = RosNode('fault_test_watcher', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.last = None   # (episode, step)
+
+    def wait_step(self, at_least: int, timeout: float):
+        """Until a feedback published from now on is at step >= at_least of its episode (the
+        reader is made here: volatile, it gets no older feedback)."""
+        from muscle_naf.ros_common import STREAM_QOS
+        from muscle_naf_msgs.msg import StepFeedback
+        self.node.create_subscription(StepFeedback, 'step_feedback',
+                                      lambda m: setattr(self, 'last', (m.episode, m.step)),
+                                      STREAM_QOS)
+
+        def mid():
+            self.executor.spin_once(timeout_sec=0.01)
+            return self.last is not None and self.last[1] >= at_least
+        wait_for(mid, timeout, interval=0.0, what=f'a step >= {at_least}')
+
+    def close(self):
+        if self.context.ok():
+            self.executor.shutdown()
+            self.node.destroy_node()
+            self.context.try_shutdown()
+
+
 def test_simulator_killed_and_restarted_agent_discards_partial_episode_and_resumes(tmp_path):
     run = tmp_path / 'run'
     run.mkdir()
     long = 200  # steps per episode: the kill comes in the middle of one
+    watcher = FeedbackWatcher()
     sim = start_sim(tmp_path, steps=long)
     agent = start_agent(run)
     restarted = None
     try:
         wait_for(lambda: len(episodes(run)) >= 2, 90, what='2 training episodes')
-        time.sleep(0.1)  # ~10-40 steps into the next episode (100-400 steps/s)
+        watcher.wait_step(10, 30)   # 10 steps into an episode, however slow the machine
+        watcher.close()
         t_kill = time.time()
         sim.proc.kill()
         sim.stop()
@@ -130,6 +168,7 @@ def test_simulator_killed_and_restarted_agent_discards_partial_episode_and_resum
         t_resumed = time.time()
         assert agent.proc.poll() is None, agent.output()
     finally:
+        watcher.close()
         code = agent.stop()
         for s in (sim, restarted):
             if s is not None:

@@ -28,8 +28,10 @@ export MPLBACKEND=Agg
 set +e
 # launch_testing's pytest plugins (on the path with the ros2 CLI) do not load under the
 # pinned pytest: keep them out; the tests run `ros2 launch` itself.
+# Two workers (pytest-xdist), each taking whole test files (module fixtures run once); each
+# worker process holds its own ROS_DOMAIN_ID (test/ros_helpers.py). `-n 0`: one process.
 python -m pytest test/ -q -p no:cacheprovider -p no:launch_testing -p no:launch_ros \
-  --timeout=600 --durations=25 "$@"
+  --timeout=600 --durations=25 -n 2 --dist loadfile "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then
