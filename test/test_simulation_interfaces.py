@@ -307,7 +307,9 @@ def test_ros2_cli_service_call_and_action_send_goal(sim, client, tmp_path):
     assert 'result=1,' in out, out
     out = ros2('action', 'send_goal', '--feedback', '/simulate_steps',
                'simulation_interfaces/action/SimulateSteps', '{steps: 3}')
-    assert 'SUCCEEDED' in out and 'completed_steps: 3' in out, out
+    # The feedback is a topic and the result a service reply: the CLI, which exits on the
+    # result, may not print the last feedback. The steps are counted below.
+    assert 'SUCCEEDED' in out and 'completed_steps: 1' in out, out
     out = ros2('service', 'call', '/reset_simulation',
                'simulation_interfaces/srv/ResetSimulation', '{}')
     assert 'result=0,' in out, out                                  # SCOPE_DEFAULT: unsupported
