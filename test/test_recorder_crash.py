@@ -110,8 +110,8 @@ def episodes_written(paths):
     from mcap_ros2.decoder import DecoderFactory
     from muscle_naf.bag_scan import scan_mcap
     summary, feedback, excitation = {}, collections.defaultdict(set), collections.defaultdict(set)
-    factory = DecoderFactory()
     for path in paths:
+        factory = DecoderFactory()   # per file: it caches decoders by schema id, a file's own
         scan = scan_mcap(path)
         for channel_id, _t, data in scan.messages:
             channel = scan.channels[channel_id]
