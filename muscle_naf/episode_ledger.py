@@ -49,6 +49,10 @@ class EpisodeLedger:
         _trim(self.feedback_step)
         return warning
 
+    def tagged(self, episode: int):
+        """Another message with an episode field (MuscleExcitation)."""
+        self.last_episode = episode
+
     def summary(self, episode: int, steps: int):
         """An EpisodeSummary: the episode had `steps` steps."""
         self.last_episode = episode

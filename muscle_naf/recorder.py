@@ -84,7 +84,8 @@ class EpisodeRecorder(Node):
                                 'Run name: prefix of every bag name')
         out = declare('output_dir', '',
                       'Run folder receiving the bags (default: ./bags/<run_name>)')
-        topics = declare('topics', list(STACK_TOPICS) + list(SKELETON_TOPICS),
+        known = {**STACK_TOPICS, **SKELETON_TOPICS}   # the stack's topics and their types
+        topics = declare('topics', list(known),
                          'Topics to record, relative to the node namespace or absolute')
         self.storage = declare('storage', 'mcap', 'Bag storage: mcap or sqlite3')
         self.split = declare('split', 'episode',
@@ -149,7 +150,6 @@ class EpisodeRecorder(Node):
         # last: a participant announces its readers in order, so a simulator that sees this
         # reader (its start gate, feedback_subscribers) already sees the others, and its first
         # step reaches every one. Other topics are subscribed once they appear in the graph.
-        known = {**STACK_TOPICS, **SKELETON_TOPICS}
         for topic in sorted(topics, key=lambda t: t.rsplit('/', 1)[-1] == 'step_feedback'):
             resolved = self.resolve_topic_name(topic)
             rel = topic.rsplit('/', 1)[-1]
@@ -337,7 +337,7 @@ class EpisodeRecorder(Node):
         elif kind == 'EpisodeSummary':
             ledger.summary(episode, int(msg.steps))
         else:
-            ledger.last_episode = episode
+            ledger.tagged(episode)
         self._route(topic, stamp, data, episode)
         if kind in ('StepFeedback', 'EpisodeSummary') and ledger.complete(episode):
             bag = self.bags.get(self._key(episode))

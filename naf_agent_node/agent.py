@@ -21,10 +21,8 @@ line.
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import pathlib
-import sys
 import threading
 import warnings
 
@@ -35,30 +33,10 @@ from . import checkpoints, exploration, kernel, objective
 from .checkpoints import CheckpointError
 from .config import AgentConfig, ConfigError
 from .curriculum import ThresholdCurriculum
+from .float_mode import flushing_denormals
 from .networks import NAFNet, NumpyMLP, hard_update, l_factors, l_matrix
 from .optimiser import GuardedAdam, NonFiniteError, check_finite
 from .replay import DualReplay
-
-
-def flushing_now() -> bool:
-    """Whether this thread's CPU flushes denormal results to zero."""
-    tiny = sys.float_info.min
-    return tiny / 2 == 0.0
-
-
-@contextlib.contextmanager
-def flushing_denormals(enabled: bool):
-    """Denormal floats flushed to zero inside (config flush_denormal: Adam's second moments of
-    near-dead weights decay into denormals, ~8x slower in the fused Adam step). The mode is the
-    thread's, so the caller's is restored after: its own numerics are left as they were."""
-    if not enabled or flushing_now():
-        yield
-        return
-    torch.set_flush_denormal(True)
-    try:
-        yield
-    finally:
-        torch.set_flush_denormal(False)
 
 
 class NAFAgent:

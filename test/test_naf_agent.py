@@ -165,12 +165,13 @@ def test_updates_flush_denormals_and_leave_the_callers_mode_as_it_was(flush, use
     mode is per thread: the caller's own numerics, e.g. hypothesis's subnormal floats, stay
     as they were)."""
     from naf_agent_node import agent as agent_module
+    from naf_agent_node.float_mode import flushing_now
     seen = {'during': []}
     inner = agent_module.NAFAgent._kernel_result if use_kernel else \
         agent_module.NAFAgent._autograd_update
 
     def spy(self, *args):
-        seen['during'].append(agent_module.flushing_now())
+        seen['during'].append(flushing_now())
         return inner(self, *args)
     monkeypatch.setattr(agent_module.NAFAgent,
                         '_kernel_result' if use_kernel else '_autograd_update', spy)
@@ -181,7 +182,7 @@ def test_updates_flush_denormals_and_leave_the_callers_mode_as_it_was(flush, use
                                         backward='cpp' if use_kernel else 'autograd'))
         _fill(ag, 12, episode_len=4)
         seen['updates'] = ag.updates
-        seen['after'] = agent_module.flushing_now()
+        seen['after'] = flushing_now()
         seen['tiny'] = (torch.tensor([1e-39]) * 1.0).item()
 
     t = threading.Thread(target=worker)

@@ -1,5 +1,5 @@
 """Activation dynamics (exact integration, time constants, inverse, the layout key, paper layouts
-unchanged bit for bit) and the tracking task / Gymnasium envs (check_env, start at rest on the
+unchanged) and the tracking task / Gymnasium envs (check_env, start at rest on the
 first point, P never reset along the way, episode length, observation layout, reward)."""
 import json
 import pathlib
