@@ -93,7 +93,7 @@ def test_layout_key():
 #: episodes per paper layout (positions, forces, rewards, distances), then the final velocity
 #: and energy: the paper layouts' physics as it was before activation dynamics existed.
 #: Compared to 1e-9, not bit for bit: numpy's BLAS picks its kernels by CPU, and they differ
-#: in the last bits (~1e-13 here).
+#: in the last bits.
 REFERENCE = pathlib.Path(__file__).with_name('data') / 'paper_layout_episodes.json'
 
 
