@@ -111,6 +111,13 @@ class NAFAgent:
                 half[ok] = 0.5 * (hi[ok] - lo[ok])
         self._obs_centre = centre.astype(np.float32)
         self._obs_inv_half = (1.0 / half).astype(np.float32)
+        self._set_landing_weight()
+
+    def _set_landing_weight(self):
+        """The distal teacher's weights (objective.py): (h_i / max h)^2 for the scaling's
+        half-ranges h, so that its landing error is a distance in the env's units."""
+        half = 1.0 / self._obs_inv_half.astype(np.float64)
+        self._landing_w_t = torch.from_numpy(((half / half.max()) ** 2).astype(np.float32))
 
     def normalize_obs(self, obs) -> np.ndarray:
         """Observation(s) as the networks see them (float32)."""
@@ -241,7 +248,7 @@ class NAFAgent:
         pairs = None if pair_idx is None else \
             self.replay.back_pairs.data[torch.from_numpy(pair_idx)]
         terms = objective.losses(self.net, self.target, batch, pairs, self.config,
-                                 self._low_t, self._scale_t)
+                                 self._low_t, self._scale_t, self._landing_w_t)
         grads = torch.autograd.grad(terms.total, self._params, allow_unused=True)
         # parameters the loss did not reach (the forward model before a pair batch): zeros
         grads = [torch.zeros_like(p) if g is None else g for g, p in zip(grads, self._params)]
@@ -359,7 +366,8 @@ class NAFAgent:
             layers=[len(net.mu_weights), len(net.vl_weights), len(net.model_weights)],
             masked_idx=opt.masked_idx, masks=opt.masks, target_v=tv_w + tv_b,
             replay=self.replay.back.data, pairs=self.replay.back_pairs.data,
-            action_low=self._low_t, action_scale=self._scale_t)
+            action_low=self._low_t, action_scale=self._scale_t,
+            landing_weight=self._landing_w_t)
 
     # -------------------------------------------------------------- checkpoints
     def state_dict(self, include_buffer: bool | None = None) -> dict:
@@ -474,6 +482,7 @@ class NAFAgent:
                 raise CheckpointError(f'{path}: observation scaling is missing or malformed')
             self._obs_centre = centre.numpy().astype(np.float32).copy()
             self._obs_inv_half = inv_half.numpy().astype(np.float32).copy()
+            self._set_landing_weight()
             size = int(st.get('buffer_size', 0))
             self.replay.back.restore(st.get('buffer') if size else None,
                                      st.get('buffer_pos', 0), 'replay')

@@ -115,6 +115,7 @@ class UpdateState:
     pairs: torch.Tensor         # the back ring of (achieved observation, action) pairs
     action_low: torch.Tensor    # the env's action box: a_unit = (a - low) / scale
     action_scale: torch.Tensor
+    landing_weight: torch.Tensor  # the distal teacher's per-dimension weights (objective.py)
 
 
 def _tril_helpers(n: int) -> list:
@@ -134,8 +135,8 @@ def bind(state: UpdateState):
     mod = load()
     if mod is None:
         return None
-    helpers = _tril_helpers(int(state.options['act_dim'])) + [state.action_low,
-                                                              state.action_scale]
+    helpers = _tril_helpers(int(state.options['act_dim'])) + [
+        state.action_low, state.action_scale, state.landing_weight]
     return mod.UpdateKernel(state.options, state.params, state.exp_avgs, state.exp_avg_sqs,
                             state.step, state.layers, state.masked_idx, state.masks,
                             state.target_v, state.replay, state.pairs, helpers)

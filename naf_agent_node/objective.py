@@ -14,9 +14,12 @@ normalised). The terms:
 2. hindsight_bc: hindsight_bc * mean ||mu(s_p) - a_p||^2 over the pairs: an achieved position
    and the excitation that reached it is an exact label for mu.
 3. hindsight_model: the forward model's fit mean ||f(a_p) - s_p||^2, and the distal teacher
-   hindsight_model * (mean ||f(mu(s_p)) - s_p||^2 + mean ||f(mu(s)) - s||^2) through a frozen
-   f: mu learns to land on its target (a position error, blind to redundant directions in
-   which the pair labels disagree).
+   hindsight_model * (mean ||f(mu(s_p)) - s_p||_w^2 + mean ||f(mu(s)) - s||_w^2) through a
+   frozen f: mu learns to land on its target (a position error, blind to redundant directions
+   in which the pair labels disagree). ||e||_w^2 = sum_i w_i e_i^2 with w = ``landing_weight``
+   (the agent's: (h_i / max h)^2 for the observation box's half-ranges h), i.e. the error in
+   the env's own units up to one factor: for a target beyond the domain the optimum is then
+   the reachable point closest to it in metres, not in the box's anisotropic [-1, 1] scaling.
 """
 from __future__ import annotations
 
@@ -54,8 +57,10 @@ def q_value(net: NAFNet, s: torch.Tensor, a_unit: torch.Tensor, cfg: AgentConfig
 
 
 def losses(net: NAFNet, target: NAFNet, batch: torch.Tensor, pairs: torch.Tensor | None,
-           cfg: AgentConfig, action_low: torch.Tensor, action_scale: torch.Tensor) -> Losses:
-    """The objective on a replay batch (and, once the pair ring holds a batch, the pairs)."""
+           cfg: AgentConfig, action_low: torch.Tensor, action_scale: torch.Tensor,
+           landing_weight: torch.Tensor | None = None) -> Losses:
+    """The objective on a replay batch (and, once the pair ring holds a batch, the pairs).
+    landing_weight: the distal teacher's per-dimension weights w (None: all 1)."""
     d, n = net.obs_dim, net.act_dim
     s, a = batch[:, :d], batch[:, d:d + n]
     r, not_done, s2 = batch[:, d + n], batch[:, d + n + 1], batch[:, d + n + 2:]
@@ -73,7 +78,8 @@ def losses(net: NAFNet, target: NAFNet, batch: torch.Tensor, pairs: torch.Tensor
             fit = (net.model_forward(a_p) - s_p).square().sum(1).mean()
             frozen = ([w.detach() for w in net.model_weights],
                       [b.detach() for b in net.model_biases])
-            teacher = sum((mlp(m, *frozen) - obs).square().sum(1).mean()
+            w = 1.0 if landing_weight is None else landing_weight
+            teacher = sum(((mlp(m, *frozen) - obs).square() * w).sum(1).mean()
                           for m, obs in ((mu_p, s_p), (mu, s)))
             total = total + fit + cfg.hindsight_model * teacher
     return Losses(total, td, q, fit)

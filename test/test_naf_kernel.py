@@ -26,9 +26,12 @@ def built():
 
 
 def _filled(n, d=3, rows=200, pairs=100, seed=2, low=0.0, high=1.0, backward='cpp', **kw):
-    """An agent whose replay and pair ring hold random rows (actions in [low, high])."""
+    """An agent whose replay and pair ring hold random rows (actions in [low, high]). Its
+    observation box is anisotropic, so the distal teacher's landing weights are not all 1."""
+    half = np.linspace(0.05, 0.1, d)
     ag = NAFAgent(d, n, AgentConfig(backward=backward, hindsight=True, warmup_steps=0, **kw),
-                  seed=seed, action_low=low, action_high=high)
+                  seed=seed, action_low=low, action_high=high, obs_low=-half, obs_high=half)
+    assert d == 1 or float(ag._landing_w_t.min()) < 0.5
     assert (ag._kernel is not None) == (backward == 'cpp')
     g = np.random.default_rng(0)
     r = np.zeros((rows, ag.replay.width), np.float32)
@@ -63,7 +66,8 @@ def test_kernel_gradients_match_the_specification(kw, n, pairs, with_pair_batch)
         torch.from_numpy(idx), None if pair_idx is None else torch.from_numpy(pair_idx))
     batch = ag.replay.back.data[torch.from_numpy(idx)]
     pair_rows = None if pair_idx is None else ag.replay.back_pairs.data[torch.from_numpy(pair_idx)]
-    ref = objective.losses(ag.net, ag.target, batch, pair_rows, ag.config, ag._low_t, ag._scale_t)
+    ref = objective.losses(ag.net, ag.target, batch, pair_rows, ag.config, ag._low_t, ag._scale_t,
+                           ag._landing_w_t)
     params = list(ag.net.parameters())
     ref_grads = torch.autograd.grad(ref.total, params, allow_unused=True)
     assert torch.allclose(loss_k, ref.td.detach(), rtol=1e-5, atol=1e-6)

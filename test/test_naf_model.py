@@ -88,6 +88,37 @@ def test_action_bounds_rescaled():
     assert bool((_q_terms(ag, s, mu + torch.tensor([0.5, 1.0]))[0] < q_mu).all())
 
 
+def test_distal_teacher_measures_landing_in_the_envs_units():
+    """The teacher's landing error is ||f(mu(s)) - s|| in the env's units, up to one factor
+    (1 / the largest half-range): on an anisotropic box its normalised error is reweighted,
+    and on a cube it is the plain normalised error."""
+    half = np.array([0.089, 0.1, 0.05])
+    cfg = dict(hindsight=True, hindsight_bc=0.0, hindsight_model=1.0, hidden_model=[8],
+               backward='autograd')
+    ag = NAFAgent(3, 2, AgentConfig(**cfg), obs_low=-half, obs_high=half)
+    np.testing.assert_allclose(ag._landing_w_t.numpy(), (half / 0.1) ** 2, rtol=1e-6)
+    g = torch.Generator().manual_seed(0)
+    pairs = torch.cat([torch.rand(16, 3, generator=g) * 2 - 1, torch.rand(16, 2, generator=g)], 1)
+    width = ag.replay.width
+    batch = torch.zeros(8, width)
+    batch[:, :3] = torch.rand(8, 3, generator=g) * 2 - 1
+    c = ag.config
+    with torch.no_grad():
+        terms = objective.losses(ag.net, ag.target, batch, pairs, c, ag._low_t, ag._scale_t,
+                                 ag._landing_w_t)
+        fit = terms.model_fit
+        h = torch.from_numpy(half).float()
+
+        def metres(s_norm):         # squared landing distance in m, over (0.1 m)^2
+            mu = objective.logistic(ag.net.mu_forward(s_norm), c)
+            return (((ag.net.model_forward(mu) - s_norm) * h).square().sum(1) / 0.01).mean()
+        teacher = metres(pairs[:, :3]) + metres(batch[:, :3])
+        expected = terms.td + fit + c.hindsight_model * teacher
+    assert torch.allclose(terms.total, expected, rtol=1e-5)
+    cube = NAFAgent(3, 2, AgentConfig(**cfg), obs_low=-0.1 * np.ones(3), obs_high=0.1 * np.ones(3))
+    assert bool((cube._landing_w_t == 1.0).all())
+
+
 def test_fused_blocks_stay_separate_after_training():
     ag = _agent(6, hidden_mu=[16, 8], hidden_v=[8, 16], hidden_l=[24, 12], warmup_steps=10)
     rng = np.random.default_rng(0)

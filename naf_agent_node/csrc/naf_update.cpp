@@ -117,13 +117,14 @@ class UpdateKernel {
     const size_t nt = target_v.size() / 2;
     tv_w_ = TL(target_v.begin(), target_v.begin() + nt);
     tv_b_ = TL(target_v.begin() + nt, target_v.end());
-    if (helpers.size() != 6) throw std::invalid_argument("naf kernel: 6 helper tensors");
+    if (helpers.size() != 7) throw std::invalid_argument("naf kernel: 7 helper tensors");
     rows_ = helpers[0];
     cols_ = helpers[1];
     scatter_ = helpers[2];
     rows_onehot_ = helpers[3];
     low_ = helpers[4];
     scale_ = helpers[5];
+    landing_w_ = helpers[6];
     steps_ = TL(params_.size(), step_);
     found_ = at::zeros({1});
     one_ = at::ones({1});
@@ -343,7 +344,8 @@ class UpdateKernel {
   }
 
   // Forward model f (hindsight_model): rows [a | *mus] in one pass; f's gradients from the
-  // fit rows, the distal teacher's gradient wrt the mu rows (f frozen for it). Returns that
+  // fit rows, the distal teacher's gradient wrt the mu rows (f frozen for it; each
+  // dimension weighted by landing_w_, objective.py's landing_weight). Returns that
   // gradient (stacked over the blocks); f's gradients and fit into grads / fit.
   Tensor model_grads_(const Tensor& a, const Tensor& s, const TL& mus, const TL& targets,
                       TL& grads, Tensor& fit) {
@@ -358,7 +360,7 @@ class UpdateKernel {
     int64_t r0 = nb;
     for (const auto& m : mus) {
       const int64_t k = m.size(0);
-      scale.push_back(res.narrow(0, r0, k) * (2.0 * hindsight_model_ / k));
+      scale.push_back(res.narrow(0, r0, k) * landing_w_ * (2.0 * hindsight_model_ / k));
       r0 += k;
     }
     TL gw, gb;
@@ -394,7 +396,7 @@ class UpdateKernel {
   TL masks_;
   Tensor buffer_, bc_buffer_;
   TL mu_w_, mu_b_, vl_w_, vl_b_, f_w_, f_b_, f_zero_, tv_w_, tv_b_;
-  Tensor rows_, cols_, scatter_, rows_onehot_, low_, scale_, found_, one_;
+  Tensor rows_, cols_, scatter_, rows_onehot_, low_, scale_, landing_w_, found_, one_;
   int64_t d_ = 0, n_ = 0;
   double gamma_ = 0, mu_slope_ = 0, l_diag_eps_ = 0, hindsight_bc_ = 0, hindsight_model_ = 0,
          adam_eps_ = 0, beta1_ = 0, beta2_ = 0;
