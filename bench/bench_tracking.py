@@ -12,6 +12,8 @@ training speed (env steps/s of the whole run, updates included). Then, on the sa
 (central-difference) reference, and CMC with the simulator's own differences (the 'plant'
 upper bound, muscle_sim_node.cmc). Curves: the ones in bench_tracking_baselines.py at 0.5 s
 laps, and shapes the training generator never makes (a square with corners, a 3-petal rose).
+arm2d_6 (arm2d_6_track, the hand): 5 cm curves at 2-4 s laps, static optimisation the only
+baseline.
 Prints RMSE / max error (mm) / lag (ms) per method; --json writes every row. No ROS.
 """
 import argparse
@@ -29,6 +31,10 @@ CASES = {
                   'square:size=0.02,lap=1,laps=2,tilt=30'],
     'point2d_14': ['circle:radius=0.02,lap=0.5,laps=4', 'figure8:size=0.02,lap=0.5,laps=4'],
     'point2d_24': ['circle:radius=0.02,lap=0.5,laps=4', 'figure8:size=0.02,lap=0.5,laps=4'],
+    # the arm's hand: curves of an arm's scale (its workspace is ~50 cm wide), around the hand
+    # at the start posture; static optimisation is its only baseline (CMC is the point mass's)
+    'arm2d_6': ['circle:radius=0.05,lap=2,laps=2', 'figure8:size=0.05,lap=2,laps=2',
+                'square:size=0.05,lap=4', 'rose:size=0.05,lap=4,k=3'],
 }
 UNSEEN = ('square', 'rose')
 
@@ -85,9 +91,10 @@ def main():
             task = env.unwrapped.task
             for spec in CASES[name]:
                 traj = parse_spec(spec, domain=task.domain, period=task.period)
-                methods = {'agent': Policy(agent, env), 'static_opt': StaticTracker(),
-                           'cmc_textbook': ComputedMuscleControl(reference='central'),
-                           'cmc_plant': ComputedMuscleControl()}
+                methods = {'agent': Policy(agent, env), 'static_opt': StaticTracker()}
+                if hasattr(task, 'layout'):           # a point mass (not a skeleton)
+                    methods.update(cmc_textbook=ComputedMuscleControl(reference='central'),
+                                   cmc_plant=ComputedMuscleControl())
                 for method, ctrl in methods.items():
                     if method != 'agent' and seed != args.seeds[0]:
                         continue          # the baselines are deterministic: once per env

@@ -68,6 +68,11 @@ def check_sim_source(env: str):
         if not pathlib.Path(params).is_file():
             raise BringupError(f'{params}: no such file (a layout or a sim params file)')
         return params, check_sim_params(pathlib.Path(params))
+    from muscle_sim_node.skeleton import TRACK_ENV_IDS
+    if extra['env'] in TRACK_ENV_IDS:
+        raise BringupError(f"{extra['env']}: a skeleton's tracking task runs in-process only "
+                           f"(python -m naf_agent_node.train --env {extra['env']}); the simulator "
+                           f"node has none")
     try:
         return '', load_sim_env(stack.tracking_source(extra['env'])[1])
     except (LayoutError, ModelError) as err:

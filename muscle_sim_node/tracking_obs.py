@@ -68,11 +68,12 @@ def check_components(components, lookahead) -> tuple[tuple[str, ...], int]:
 class TrackingObservation:
     """The observation of a set of components (module doc) on one layout."""
 
-    def __init__(self, layout: Layout, components=DEFAULT_COMPONENTS, lookahead: int = LOOKAHEAD):
+    def __init__(self, layout: Layout, components=DEFAULT_COMPONENTS, lookahead: int = LOOKAHEAD,
+                 error_box: float = ERROR_BOX):
         self.components, self.lookahead = check_components(components, lookahead)
         lo, hi = observation_box(layout.anchors, layout.dimension)
         ahead = self.lookahead + 1
-        v, e = np.full(3, VELOCITY_BOX), np.full(3, ERROR_BOX)
+        v, e = np.full(3, VELOCITY_BOX), np.full(3, float(error_box))
         n = layout.num_muscles
         boxes = {'target': (lo, hi), 'targets': (np.tile(lo, ahead), np.tile(hi, ahead)),
                  'errors': (-np.tile(e, ahead), np.tile(e, ahead)),

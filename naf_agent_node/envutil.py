@@ -66,11 +66,14 @@ def is_tracking_env(env) -> bool:
 
 def default_config_for(name: str):
     """The agent config an env takes when the user names none: config/agent_track.yaml for a
-    tracking env id (muscle_sim_node.layout.tracking_base), None (config/agent.yaml) for any
-    other."""
+    tracking env id (a point-mass layout's, muscle_sim_node.layout.tracking_base, or a
+    skeleton model's, muscle_sim_node.skeleton.TRACK_ENV_IDS), None (config/agent.yaml) for
+    any other."""
     from muscle_sim_node.layout import tracking_base
+    from muscle_sim_node.skeleton import TRACK_ENV_IDS
     from .config import TRACK_CONFIG_PATH
-    return TRACK_CONFIG_PATH if tracking_base(name) is not None else None
+    tracking = tracking_base(name) is not None or name in TRACK_ENV_IDS
+    return TRACK_CONFIG_PATH if tracking else None
 
 
 def make_agent_env(name: str, cfg, training: bool = False, **kwargs):

@@ -4,7 +4,9 @@
         [--checkpoint CKPT [--lead N]] [--baseline static_opt|cmc] [--out DIR]
         [--control-period S]
 
---env: a tracking env id (``<layout>_track``, muscle_sim_node.envs). --trajectory: a 't,x,y,z'
+--env: a tracking env id (``<layout>_track``, muscle_sim_node.envs, or a skeleton model's,
+``arm2d_6_track``: the hand is the tracked point, and only static_opt is its baseline: CMC is
+written for the point mass). --trajectory: a 't,x,y,z'
 CSV file (trajectories.load_csv, resampled to the control period), a rosbag2 bag (folder or
 .mcap/.db3 file) with a PoseStamped or PointStamped stream in frame world, ``BAG[:TOPIC]``
 (trajectory_bag.load_bag: header stamps give the times), or a spec string
@@ -117,8 +119,7 @@ def _parse(argv):
 def _make_env(name: str, control_period, agent=None):
     """The tracking env; for an agent that observes more than the target, made with its config's
     observation components and lookahead (stored in the checkpoint)."""
-    from .envutil import EnvError, make_env
-    from muscle_sim_node.tracking import TrackingEnv
+    from .envutil import EnvError, is_tracking_env, make_env
     kw = {} if control_period is None else {'control_period': control_period}
     if agent is not None and list(agent.config.observation) != ['target']:
         kw.update(observation=list(agent.config.observation), lookahead=agent.config.lookahead)
@@ -128,11 +129,16 @@ def _make_env(name: str, control_period, agent=None):
         raise CliError(_one_line(e)) from None
     except Exception as e:  # noqa: BLE001 - the env's own validation (layout, period)
         raise CliError(f'cannot make env {name!r}: {_one_line(e)}') from None
-    if not isinstance(env.unwrapped, TrackingEnv):
+    if not is_tracking_env(env):
         env.close()
         raise CliError(f'env {name!r} is not a tracking env (use <layout>_track, e.g. '
-                       f'point2d_6_track)')
+                       f'point2d_6_track, or arm2d_6_track)')
     return env
+
+
+def baselines_for(task) -> tuple:
+    """The baselines a tracking task has: both for a point mass, static_opt for a skeleton."""
+    return BASELINES if hasattr(task, 'layout') else ('static_opt',)
 
 
 def _trajectory_kind(text: str) -> str:
@@ -241,6 +247,11 @@ def main(argv=None) -> int:
         agent = _load_agent(args.checkpoint) if args.checkpoint else None
         env = _make_env(args.env, args.control_period, agent)
         task = env.unwrapped.task
+        baselines = baselines_for(task)
+        if args.baseline is not None and args.baseline not in baselines:
+            env.close()
+            raise CliError(f'--baseline {args.baseline}: env {args.env!r} has only '
+                           f'{", ".join(baselines)}')
         traj = _load_trajectory(args.trajectory, task)
         if len(traj.resample(task.period)) < 2:
             raise CliError(f'trajectory {args.trajectory!r} is shorter than one control period '
@@ -258,13 +269,14 @@ def main(argv=None) -> int:
 
     from muscle_sim_node.cmc import run_tracking
     from .agent import NonFiniteError
-    names = list(task.layout.muscle_names)
+    skeleton = not hasattr(task, 'layout')
+    names = list(task.model.muscle_names if skeleton else task.layout.muscle_names)
     runs = {}
     try:
         if tracker is not None:
             main_name = tracker.name
             runs[main_name] = run_tracking(task, tracker, traj, name=main_name)
-            for b in BASELINES:
+            for b in baselines:
                 runs[b] = run_tracking(task, _baseline(b), traj, name=b)
         else:
             main_name = args.baseline
@@ -285,17 +297,18 @@ def main(argv=None) -> int:
         'control_period': float(task.period), 'steps': len(run.t) - 1,
         'duration': float(run.t[-1]), 'muscles': names,
         **_metrics(run),
-        'baselines': {b: _metrics(runs[b]) for b in BASELINES if b in runs},
+        'baselines': {b: _metrics(runs[b]) for b in baselines if b in runs},
     }
     try:
         (out / 'summary.json').write_text(json.dumps(summary, indent=1))
         write_track_csv(run, names, out / 'track.csv')
         if tracker is not None:
-            for b in BASELINES:
+            for b in baselines:
                 write_track_csv(runs[b], names, out / f'track_{b}.csv')
         from .plots import excitation_heatmap, tracking_error, tracking_path
         title = f'{args.env}: {args.trajectory}'
-        tracking_path(runs, out / 'path.png', task.layout.anchors, title=title)
+        tracking_path(runs, out / 'path.png', None if skeleton else task.layout.anchors,
+                      title=title)
         tracking_error(runs, out / 'error.png', title=title)
         excitation_heatmap(run.t, run.excitation, names, out / 'excitation.png',
                            title=f'{main_name}: {args.trajectory}')
