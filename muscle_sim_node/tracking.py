@@ -85,42 +85,19 @@ class TrackingStep(StepResult):
     time: float = 0.0                                                   # s since the reset
 
 
-class TrackingTask:
-    """Tracking episodes on one layout (module doc); the same MuscleWorld and MotionDomain as
-    MuscleTask, with its own episode logic and reward."""
+class TrackingEpisodes:
+    """The episode bookkeeping of a tracking task, shared by the point mass's (TrackingTask) and
+    a skeleton's (skeleton/tracking.py): the targets r_0 .. r_K of the running episode, the step
+    index, the end after step K. A subclass has ``world`` (set_excitation, advance), ``domain``,
+    ``period``, ``num_muscles``, ``rng``, ``random_options``, and says how far outside the
+    domain a trajectory may go (``domain_tolerance``, m; inf: only the plane check)."""
 
-    def __init__(self, layout, seed: int | None = None, *, control_period: float = TRACK_PERIOD,
-                 activation_dynamics=True, substep: float | None = None,
-                 reward_scale: float = REWARD_SCALE, random_options: dict | None = None):
-        self._layout = tracking_layout(layout, control_period, activation_dynamics, substep)
-        self.world = MuscleWorld(self._layout)
-        self.domain = MotionDomain(self._layout, self.world.muscles)
-        self.static = StaticOptimizationController(self._layout, self.domain)
-        self.rng = np.random.default_rng(seed)
-        self.reward_scale = float(reward_scale)
-        #: keyword arguments of trajectories.random_smooth for the default trajectories
-        self.random_options = dict(random_options or {})
+    domain_tolerance = np.inf
+
+    def _init_episodes(self):
         self._episode, self._step, self._done = -1, 0, True
         self.reference: Trajectory | None = None     # the trajectory resampled to the period
         self.targets = np.zeros((0, 3))
-
-    @property
-    def layout(self) -> Layout:
-        return self._layout
-
-    @property
-    def box(self):
-        """(low, high) of a target observation: the anchors' box (layout.observation_box; the
-        trajectories stay inside the domain)."""
-        return observation_box(self._layout.anchors, self._layout.dimension)
-
-    @property
-    def num_muscles(self) -> int:
-        return self._layout.num_muscles
-
-    @property
-    def period(self) -> float:
-        return self._layout.control_period
 
     @property
     def num_steps(self) -> int:
@@ -144,14 +121,10 @@ class TrackingTask:
         return random_smooth(self.domain, self.rng if rng is None else rng,
                              **self.random_options)
 
-    def upcoming(self, count: int) -> np.ndarray:
-        """(count, 3): r_k, r_{k+1}, ... from the current step, the last target repeated."""
-        idx = np.minimum(self._step + np.arange(count), self.num_steps)
-        return self.targets[idx]
-
-    def reset(self, trajectory=None, rng: np.random.Generator | None = None) -> TrackingStep:
-        """Start following `trajectory` (Trajectory, spec string, or None: a random curve drawn
-        with `rng`, default the task's)."""
+    def _begin(self, trajectory, rng) -> np.ndarray:
+        """(reference, targets): `trajectory` (Trajectory, spec string, or None: a random curve
+        drawn with `rng`, default the task's) resampled to the period, checked against the
+        domain, and its targets (K + 1, 3) (2D: y = 0). _started() then starts the episode."""
         if trajectory is None:
             trajectory = self.random_trajectory(rng)
         elif isinstance(trajectory, str):
@@ -160,17 +133,80 @@ class TrackingTask:
             raise TypeError(f'trajectory must be a Trajectory or a spec string, got '
                             f'{type(trajectory).__name__}')
         ref = trajectory.resample(self.period)
-        check_domain(ref, self.domain, tolerance=np.inf)      # 2D: the plane y = 0
+        check_domain(ref, self.domain, tolerance=self.domain_tolerance)   # 2D: the plane y = 0
         targets = np.array(ref.positions)
-        if self._layout.dimension == 2:
+        if self.domain.dimension == 2:
             targets[:, 1] = 0.0
+        return ref, targets
+
+    def _started(self, ref, targets):
+        self.reference, self.targets = ref, targets
+        self._episode += 1
+        self._step, self._done = 0, False
+
+    def _advance(self, excitation) -> np.ndarray:
+        """Hold `excitation` (validated, clipped to [0, 1]) for one period; the step counted."""
+        if self._done:
+            raise EpisodeDoneError('no tracking episode running: call reset()' if self._episode < 0
+                                   else f'episode {self._episode} ended at step {self._step}; '
+                                        f'call reset()')
+        u = validate_excitation(excitation, self.num_muscles)
+        self.world.set_excitation(u, validated=True)
+        self.world.advance()
+        self._step += 1
+        self._done = self._step >= self.num_steps
+        return u
+
+
+class TrackingTask(TrackingEpisodes):
+    """Tracking episodes on one layout (module doc); the same MuscleWorld and MotionDomain as
+    MuscleTask, with its own episode logic and reward."""
+
+    def __init__(self, layout, seed: int | None = None, *, control_period: float = TRACK_PERIOD,
+                 activation_dynamics=True, substep: float | None = None,
+                 reward_scale: float = REWARD_SCALE, random_options: dict | None = None):
+        self._layout = tracking_layout(layout, control_period, activation_dynamics, substep)
+        self.world = MuscleWorld(self._layout)
+        self.domain = MotionDomain(self._layout, self.world.muscles)
+        self.static = StaticOptimizationController(self._layout, self.domain)
+        self.rng = np.random.default_rng(seed)
+        self.reward_scale = float(reward_scale)
+        #: keyword arguments of trajectories.random_smooth for the default trajectories
+        self.random_options = dict(random_options or {})
+        self._init_episodes()
+
+    @property
+    def layout(self) -> Layout:
+        return self._layout
+
+    @property
+    def box(self):
+        """(low, high) of a target observation: the anchors' box (layout.observation_box; the
+        trajectories stay inside the domain)."""
+        return observation_box(self._layout.anchors, self._layout.dimension)
+
+    @property
+    def num_muscles(self) -> int:
+        return self._layout.num_muscles
+
+    @property
+    def period(self) -> float:
+        return self._layout.control_period
+
+    def upcoming(self, count: int) -> np.ndarray:
+        """(count, 3): r_k, r_{k+1}, ... from the current step, the last target repeated."""
+        idx = np.minimum(self._step + np.arange(count), self.num_steps)
+        return self.targets[idx]
+
+    def reset(self, trajectory=None, rng: np.random.Generator | None = None) -> TrackingStep:
+        """Start following `trajectory` (Trajectory, spec string, or None: a random curve drawn
+        with `rng`, default the task's)."""
+        ref, targets = self._begin(trajectory, rng)
         sol = self.static.solve(targets[0])
         self.world.reset_state(sol.target)
         self.world.set_excitation(sol.excitation, validated=True)
         self.world.set_activation(sol.excitation)
-        self.reference, self.targets = ref, targets
-        self._episode += 1
-        self._step, self._done = 0, False
+        self._started(ref, targets)
         return self._result(0.0, sol.excitation)
 
     def trajectory_from_points(self, points, name: str = 'trajectory') -> Trajectory:
@@ -199,15 +235,7 @@ class TrackingTask:
 
     def step(self, excitation) -> TrackingStep:
         """Hold `excitation` (N values, clipped to [0, 1]) for one period; score P at r_{k+1}."""
-        if self._done:
-            raise EpisodeDoneError('no tracking episode running: call reset()' if self._episode < 0
-                                   else f'episode {self._episode} ended at step {self._step}; '
-                                        f'call reset()')
-        u = validate_excitation(excitation, self.num_muscles)
-        self.world.set_excitation(u, validated=True)
-        self.world.advance()
-        self._step += 1
-        self._done = self._step >= self.num_steps
+        u = self._advance(excitation)
         d = float(np.linalg.norm(self.world.position - self.targets[self._step]))
         return self._result(tracking_reward(d, self.reward_scale), u)
 

@@ -11,8 +11,10 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import muscle_sim_node.envs  # noqa: F401  (registers arm2d_6_track too)
+from muscle_sim_node.layout import observation_box
 from muscle_sim_node.skeleton.static_opt import IKError, inverse_kinematics
-from muscle_sim_node.skeleton.tracking import ArmTrackingEnv, tracking_model
+from muscle_sim_node.skeleton.tracking import (ARM_ERROR_BOX, ARM_REWARD_SCALE,
+                                             ArmTrackingEnv, tracking_model)
 from muscle_sim_node.tracking import tracking_reward
 from muscle_sim_node.trajectories import TrajectoryError, circle
 from naf_agent_node.config import TRACK_CONFIG_PATH, load_agent_config
@@ -38,6 +40,8 @@ def test_env_id_registered_checked_and_given_the_tracking_config(env):
     assert u.components == tuple(cfg.observation) and u.lookahead == cfg.lookahead
     # errors (6 x 3), the hand, its velocity, 6 activations
     assert agent_env.observation_space.shape == (3 * (cfg.lookahead + 1) + 3 + 3 + 6,)
+    assert cfg.observation[0] == 'errors'       # an arm's errors are seen to +-10 cm
+    np.testing.assert_allclose(agent_env.observation_space.high[:3], ARM_ERROR_BOX)
     agent_env.close()
 
 
@@ -53,7 +57,7 @@ def test_workspace_matches_inverse_kinematics(env):
     task = env.unwrapped.task
     ws, model = task.domain, task.model
     rng = np.random.default_rng(0)
-    lo, hi = task.box
+    lo, hi = observation_box(task.hands, 2)
     pts = rng.uniform(lo, hi, (300, 3))
     pts[:, 1] = 0.0
     q, ok = ws.angles(pts)
@@ -83,7 +87,7 @@ def test_reset_starts_at_rest_on_the_first_point_and_holds_there(env):
     for _ in range(50):                                 # 0.5 s: the hand stays put
         obs, r, term, trunc, info = env.step(a)
         assert not term and not trunc
-        assert r == pytest.approx(tracking_reward(info['distance']))
+        assert r == pytest.approx(tracking_reward(info['distance'], ARM_REWARD_SCALE))
     assert np.linalg.norm(info['point_mass'] - start) < 1e-4
     k = 0
     while not trunc:

@@ -7,7 +7,9 @@ puts the hand on r_0 (inverse kinematics), with the static-optimisation excitati
 it there (ArmStaticOptimization, min sum a^2) and the activations equal to it, so nothing moves
 until the controller acts; step k holds the excitation for one period and scores the hand at
 t_{k+1} against r_{k+1} with tracking.tracking_reward (the one definition); the arm is never
-reset along the way; the episode is truncated after its last target.
+reset along the way; the episode is truncated after its last target. The arm's scale sets two
+constants the point mass has smaller: the reward's scale (ARM_REWARD_SCALE, 1 cm: r = -d / 1 cm)
+and the 'errors' observation's box (ARM_ERROR_BOX, +-10 cm), both measured (docs/SKELETON.md).
 
 The model: the file's, with control_period T (its substep if it divides T, else T) and, by
 default, first-order activation dynamics (the file's time constants, else 10 / 40 ms).
@@ -25,18 +27,13 @@ from __future__ import annotations
 import math
 from types import SimpleNamespace
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from ..activation import TAU_ACT, TAU_DEACT
-from ..layout import observation_box
-from ..muscles import validate_excitation
-from ..task import EpisodeDoneError
-from ..tracking import REWARD_SCALE, TRACK_PERIOD, TrackingStep, tracking_reward
-from ..tracking_obs import (DEFAULT_COMPONENTS, ERROR_BOX, LOOKAHEAD, TrackingObservation,
-                            check_components)
-from ..trajectories import Trajectory, TrajectoryError, check_domain, parse_spec, random_smooth
+from ..tracking import TRACK_PERIOD, TrackingEnv, TrackingEpisodes, TrackingStep, tracking_reward
+from ..tracking_obs import DEFAULT_COMPONENTS, LOOKAHEAD, TrackingObservation, check_components
+from ..trajectories import TrajectoryError
 from .model import Model, load_model
 from .static_opt import ArmStaticOptimization, _planar_chain
 from .task import workspace_hands
@@ -44,6 +41,12 @@ from .world import SkeletonWorld
 
 #: Default random curves on an arm: excursions of 1-8 cm (an arm's workspace is ~50 cm wide).
 ARM_RANDOM_OPTIONS = {'size': (0.01, 0.08)}
+#: Distance (m) that costs a reward of -1 per step: an arm's errors early in training are
+#: decimetres, and at the point mass's 1 mm the rewards (-100s per step) made the agent diverge.
+ARM_REWARD_SCALE = 0.01
+#: Bound (m) of the 'errors' observation (the point mass's 2 cm would clip an arm's errors
+#: until it already tracks to 2 cm).
+ARM_ERROR_BOX = 0.1
 
 
 class Workspace:
@@ -127,11 +130,13 @@ def tracking_model(model, control_period: float = TRACK_PERIOD, activation_dynam
     return m.with_overrides(**over)
 
 
-class ArmTrackingTask:
+class ArmTrackingTask(TrackingEpisodes):
     """Tracking episodes of the hand of one skeleton model (module doc)."""
 
+    domain_tolerance = 0.002       # m: points this far outside the workspace are refused
+
     def __init__(self, model, seed: int | None = None, *, control_period: float = TRACK_PERIOD,
-                 activation_dynamics=True, reward_scale: float = REWARD_SCALE,
+                 activation_dynamics=True, reward_scale: float = ARM_REWARD_SCALE,
                  random_options: dict | None = None):
         self._model = tracking_model(model, control_period, activation_dynamics)
         self.world = SkeletonWorld(self._model)
@@ -145,19 +150,12 @@ class ArmTrackingTask:
         _, self._ee_body, self._ee_pos = self._model.end_effector
         kin = self.world.kin
         self._ee_moving = kin.ancestors[[kin.body_index[self._ee_body]]].astype(np.float64)
-        self._episode, self._step, self._done = -1, 0, True
-        self.reference: Trajectory | None = None
-        self.targets = np.zeros((0, 3))
         self._hand = self._velocity = np.zeros(3)
+        self._init_episodes()
 
     @property
     def model(self) -> Model:
         return self._model
-
-    @property
-    def box(self):
-        """(low, high) of a hand observation: the workspace's hand box (ArmTask.box)."""
-        return observation_box(self.hands, self._model.dimension)
 
     @property
     def num_muscles(self) -> int:
@@ -168,22 +166,6 @@ class ArmTrackingTask:
         return self._model.control_period
 
     @property
-    def num_steps(self) -> int:
-        return len(self.targets) - 1
-
-    @property
-    def step_index(self) -> int:
-        return self._step
-
-    @property
-    def episode(self) -> int:
-        return self._episode
-
-    @property
-    def done(self) -> bool:
-        return self._done
-
-    @property
     def hand(self) -> np.ndarray:
         return self._hand.copy()
 
@@ -191,56 +173,30 @@ class ArmTrackingTask:
     def hand_velocity(self) -> np.ndarray:
         return self._velocity.copy()
 
-    def random_trajectory(self, rng: np.random.Generator | None = None) -> Trajectory:
-        return random_smooth(self.domain, self.rng if rng is None else rng,
-                             **self.random_options)
-
     def reset(self, trajectory=None, rng: np.random.Generator | None = None) -> TrackingStep:
         """Start following `trajectory` (Trajectory, spec string, or None: a random curve)."""
-        if trajectory is None:
-            trajectory = self.random_trajectory(rng)
-        elif isinstance(trajectory, str):
-            trajectory = parse_spec(trajectory, domain=self.domain)
-        elif not isinstance(trajectory, Trajectory):
-            raise TypeError(f'trajectory must be a Trajectory or a spec string, got '
-                            f'{type(trajectory).__name__}')
-        ref = trajectory.resample(self.period)
-        check_domain(ref, self.domain)
-        targets = np.array(ref.positions)
-        if self._model.dimension == 2:
-            targets[:, 1] = 0.0
+        ref, targets = self._begin(trajectory, rng)
         q, ok = self.domain.angles(targets[0])
         if not ok[0]:
-            raise TrajectoryError(trajectory.name or 'trajectory',
+            raise TrajectoryError(ref.name or 'trajectory',
                                   f'its first point ({", ".join(f"{v:.4g}" for v in targets[0])})'
                                   f' m is outside the hand\'s workspace: the arm starts there')
-        q0 = q[0]
-        sol = self.static.solve_posture(q0)
-        self.world.reset_state(q0)
+        sol = self.static.solve_posture(q[0])
+        self.world.reset_state(q[0])
         self.world.set_excitation(sol.excitation, validated=True)
         if self.world.activation_dynamics is not None:
             self.world.set_activation(sol.excitation)
-        self.reference, self.targets = ref, targets
-        self._episode += 1
-        self._step, self._done = 0, False
+        self._started(ref, targets)
         return self._result(0.0, sol.excitation)
 
     def step(self, excitation) -> TrackingStep:
         """Hold `excitation` (N values, clipped to [0, 1]) for one period; score the hand."""
-        if self._done:
-            raise EpisodeDoneError('no tracking episode running: call reset()' if self._episode < 0
-                                   else f'episode {self._episode} ended at step {self._step}; '
-                                        f'call reset()')
-        u = validate_excitation(excitation, self.num_muscles)
-        self.world.set_excitation(u, validated=True)
-        self.world.advance()
-        self._step += 1
-        self._done = self._step >= self.num_steps
-        r = self._result(None, u)
+        u = self._advance(excitation)
+        r = self._result(0.0, u)
         r.reward = tracking_reward(r.distance, self.reward_scale)
         return r
 
-    def _result(self, reward, excitation) -> TrackingStep:
+    def _result(self, reward: float, excitation) -> TrackingStep:
         w, kin = self.world, self.world.kin
         q, qd = w.joint_state()
         fr = kin.frames(q)
@@ -250,9 +206,8 @@ class ArmTrackingTask:
         target = self.targets[self._step].copy()
         return TrackingStep(
             episode=self._episode, step=self._step, target=target, point_mass=self._hand.copy(),
-            distance=float(np.linalg.norm(self._hand - target)),
-            reward=0.0 if reward is None else reward, terminal=False, truncated=self._done,
-            excitation=np.array(excitation, dtype=np.float64),
+            distance=float(np.linalg.norm(self._hand - target)), reward=reward, terminal=False,
+            truncated=self._done, excitation=np.array(excitation, dtype=np.float64),
             muscle_force=w.muscle_forces(), sim_time=w.time, activation=w.activation,
             velocity=self._velocity.copy(), time=self._step * self.period)
 
@@ -260,16 +215,14 @@ class ArmTrackingTask:
         self.world.close()
 
 
-class ArmTrackingEnv(gym.Env):
-    """Gymnasium env of ArmTrackingTask (module doc); the interface of tracking.TrackingEnv."""
-
-    metadata = {'render_modes': []}
-    evaluation_metric = 'tracking'
+class ArmTrackingEnv(TrackingEnv):
+    """Gymnasium env of ArmTrackingTask (module doc): TrackingEnv's reset, step and hindsight on
+    the hand; info adds `hand` and `joint_angles`."""
 
     def __init__(self, model='arm2d_6', observation=DEFAULT_COMPONENTS,
                  lookahead: int = LOOKAHEAD, control_period: float = TRACK_PERIOD,
-                 activation_dynamics=True, reward_scale: float = REWARD_SCALE,
-                 random_options: dict | None = None, error_box: float = ERROR_BOX,
+                 activation_dynamics=True, reward_scale: float = ARM_REWARD_SCALE,
+                 random_options: dict | None = None, error_box: float = ARM_ERROR_BOX,
                  render_mode=None):
         if render_mode is not None:
             raise ValueError('ArmTrackingEnv has no render modes')
@@ -289,37 +242,11 @@ class ArmTrackingEnv(gym.Env):
         self.action_space = spaces.Box(0.0, 1.0, shape=(self.model.num_muscles,),
                                        dtype=np.float32)
 
-    @property
-    def domain(self) -> Workspace:
-        return self.task.domain
-
     def observation(self) -> np.ndarray:
         t = self.task
         return self._observe.observe(t.targets, t.step_index, t.period, t.hand,
                                      t.hand_velocity, t.world.activation)
 
-    def relabel_path(self, infos) -> list:
-        """Hindsight along the path the hand took (TrackingEnv.relabel_path)."""
-        return self._observe.along_path([i['point_mass'] for i in infos],
-                                        [i['velocity'] for i in infos],
-                                        [i['activations'] for i in infos], self.task.period)
-
     def _info(self, r: TrackingStep) -> dict:
-        return {'target': r.target, 'point_mass': r.point_mass, 'hand': r.point_mass.copy(),
-                'velocity': r.velocity, 'distance': r.distance, 'activations': r.activation,
-                'excitation': r.excitation, 'muscle_force': r.muscle_force, 'step': r.step,
-                'time': r.time, 'joint_angles': self.task.world.joint_angles}
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        traj = (options or {}).get('trajectory')
-        r = self.task.reset(traj if traj is not None else
-                            self.task.random_trajectory(self.np_random))
-        return self.observation(), self._info(r)
-
-    def step(self, action):
-        r = self.task.step(action)
-        return self.observation(), float(r.reward), False, bool(r.truncated), self._info(r)
-
-    def close(self):
-        self.task.close()
+        return {**super()._info(r), 'hand': r.point_mass.copy(),
+                'joint_angles': self.task.world.joint_angles}
