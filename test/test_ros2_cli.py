@@ -98,6 +98,18 @@ class Group:
         except ProcessLookupError:
             pass
 
+    def wait_exit(self, timeout: float):
+        """Wait for the command to exit; on a timeout an AssertionError with what is still
+        running in its session and the end of its output (what a hang needs to be told apart)."""
+        try:
+            self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            ps = subprocess.run(['ps', '-o', 'pid,ppid,stat,etime,wchan:20,args', '-s',
+                                 str(self.proc.pid)], capture_output=True, text=True).stdout
+            raise AssertionError(f'{self.proc.args[:3]} still running {timeout:g} s after the '
+                                 f'signal; its session:\n{ps}\noutput:\n{self.output()[-4000:]}'
+                                 ) from None
+
     def stop(self, timeout=30.0):
         """SIGINT to the whole session (what Ctrl-C in a terminal does), SIGKILL if it hangs."""
         self.signal(signal.SIGINT)
@@ -297,7 +309,7 @@ def test_launch_sigint_mid_training_stops_every_node_and_saves_the_checkpoint(en
             g.proc.send_signal(signal.SIGINT)
         else:
             g.signal(signal.SIGINT)
-        g.proc.wait(timeout=40)
+        g.wait_exit(40)
         wait_for(lambda: not g.alive(), 20, what='every node to stop')
     finally:
         g.stop()
@@ -317,7 +329,7 @@ def test_launch_exits_1_when_the_agent_fails(env, tmp_path):
         _, m = g.wait_line(r'\[naf_agent_node-\d+\]: process started with pid \[(\d+)\]', 60)
         g.wait_line(r'naf_agent_node.*train mode', 120)
         os.kill(int(m.group(1)), signal.SIGKILL)
-        g.proc.wait(timeout=40)
+        g.wait_exit(40)
         wait_for(lambda: not g.alive(), 20, what='the simulator to stop')
     finally:
         g.stop()
@@ -341,7 +353,7 @@ def test_launch_restarts_a_simulator_that_dies(env, tmp_path):
         wait_for(lambda: len(re.findall("muscle_sim_node]: env 'point2d_6'", g.output())) == 2,
                  60, interval=0.2, what='the restarted simulator')
         g.proc.send_signal(signal.SIGINT)
-        g.proc.wait(timeout=40)
+        g.wait_exit(40)
         wait_for(lambda: not g.alive(), 20, what='every node to stop')
     finally:
         g.stop()

@@ -148,10 +148,10 @@ def test_arm_tracking_env_rejects_unknown_components():
         ArmTrackingEnv(observation=['hand_only'])
 
 
-def test_the_ros_stack_refuses_a_skeleton_tracking_id_in_one_line():
+def test_the_ros_stack_refuses_a_skeleton_tracking_id_in_one_line(tmp_path):
     from ros_helpers import executable, ros_env
     r = subprocess.run([executable('muscle_naf_bringup'), 'train', '--env', 'arm2d_6_track',
-                        '--steps', '10'], env=ros_env(), capture_output=True, text=True,
-                       timeout=60)
+                        '--steps', '10', '--run-dir', str(tmp_path / 'run')], env=ros_env(),
+                       capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.count('\n') == 1
     assert 'runs in-process only' in r.stderr
