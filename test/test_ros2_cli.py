@@ -59,8 +59,13 @@ class Group:
     def __init__(self, argv, env, log: pathlib.Path | None = None):
         self.lines: list[tuple[float, str]] = []
         out = open(log, 'w') if log else subprocess.PIPE
+        # SIGINT at its default, as a terminal's foreground program has it: a shell's background
+        # job (a CI runner's, say) starts programs with SIGINT ignored, and Python, hence ros2
+        # launch, then keeps ignoring it
         self.proc = subprocess.Popen(argv, env=env, stdout=out, stderr=subprocess.STDOUT,
-                                     text=True, start_new_session=True)
+                                     text=True, start_new_session=True,
+                                     preexec_fn=lambda: signal.signal(signal.SIGINT,
+                                                                      signal.SIG_DFL))
         if log:
             out.close()
         else:
