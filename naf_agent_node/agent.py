@@ -111,13 +111,7 @@ class NAFAgent:
                 half[ok] = 0.5 * (hi[ok] - lo[ok])
         self._obs_centre = centre.astype(np.float32)
         self._obs_inv_half = (1.0 / half).astype(np.float32)
-        self._set_landing_weight()
-
-    def _set_landing_weight(self):
-        """The distal teacher's weights (objective.py): (h_i / max h)^2 for the scaling's
-        half-ranges h, so that its landing error is a distance in the env's units."""
-        half = 1.0 / self._obs_inv_half.astype(np.float64)
-        self._landing_w_t = torch.from_numpy(((half / half.max()) ** 2).astype(np.float32))
+        self._landing_w_t = objective.landing_weight(self._obs_inv_half)
 
     def normalize_obs(self, obs) -> np.ndarray:
         """Observation(s) as the networks see them (float32)."""
@@ -483,7 +477,7 @@ class NAFAgent:
                 raise CheckpointError(f'{path}: observation scaling is missing or malformed')
             self._obs_centre = centre.numpy().astype(np.float32).copy()
             self._obs_inv_half = inv_half.numpy().astype(np.float32).copy()
-            self._set_landing_weight()
+            self._landing_w_t = objective.landing_weight(self._obs_inv_half)
             size = int(st.get('buffer_size', 0))
             self.replay.back.restore(st.get('buffer') if size else None,
                                      st.get('buffer_pos', 0), 'replay')

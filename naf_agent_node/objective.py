@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .config import AgentConfig
@@ -41,6 +42,13 @@ class Losses:
     td: torch.Tensor             # term 1 (reported as the update's loss)
     q: torch.Tensor              # Q(s, a) of the batch
     model_fit: torch.Tensor | None = None   # the forward model's fit (term 3), with pairs
+
+
+def landing_weight(obs_inv_half) -> torch.Tensor:
+    """The distal teacher's weights w (term 3): (h_i / max h)^2 for the observation scaling's
+    half-ranges h (given as 1 / h), so that its landing error is a distance in the env's units."""
+    half = 1.0 / np.asarray(obs_inv_half, dtype=np.float64)
+    return torch.from_numpy(((half / half.max()) ** 2).astype(np.float32))
 
 
 def logistic(z: torch.Tensor, cfg: AgentConfig) -> torch.Tensor:

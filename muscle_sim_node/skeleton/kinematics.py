@@ -76,6 +76,9 @@ class Kinematics:
                 anc[b] = anc[pa]
             anc[b, self.joint_of_body[b]] = True
         self.ancestors = anc
+        _, ee_body, ee_pos = model.end_effector
+        #: the end effector: its body, its position there, the joints that move it (float)
+        self._ee = (ee_body, ee_pos, anc[[self.body_index[ee_body]]].astype(np.float64))
         self._eye = np.eye(3)
         # all axes equal (e.g. a planar model): rotations commute, R_b = Rot(axis, theta_b)
         # with theta_b the sum of q over b's joint and its ancestors' -- frames() vectorised
@@ -132,6 +135,12 @@ class Kinematics:
         zj = frames.z[self.body_of_joint]
         wq = moving * qd                                  # (k, nq)
         return cross3(wq @ zj, points) - wq @ cross3(zj, frames.p[self.body_of_joint])
+
+    def end_effector_state(self, frames: Frames, qd) -> tuple[np.ndarray, np.ndarray]:
+        """(position (3,), velocity J(q) qd (3,)) of the model's end effector."""
+        body, pos, moving = self._ee
+        point = self.world_points(frames, [body], [pos])
+        return point[0], self.point_velocities(frames, moving, point, qd)[0]
 
     def point_jacobian(self, frames: Frames, body_idx, points) -> np.ndarray:
         """dP/dq (k, 3, nq) of world points on bodies body_idx (world rows give zeros)."""

@@ -124,8 +124,6 @@ class SkeletonSim:
         origins = np.array([line[0] for line in path_polylines(w.paths, self._fr)])
         self.layout = skeleton_layout(model, workspace_hands(model, w), origins)
         self.domain = Box(self.layout.domain_bounds)
-        _, self._ee_body, self._ee_pos = model.end_effector
-        self._ee_moving = w.kin.ancestors[[w.kin.body_index[self._ee_body]]].astype(np.float64)
 
     @property
     def box(self):
@@ -162,8 +160,7 @@ class SkeletonSim:
         kin = w.kin
         q, qd = w.joint_state()
         self._q, self._fr, self._tension = q, kin.frames(q), np.asarray(r.muscle_force)
-        hand = kin.world_points(self._fr, [self._ee_body], [self._ee_pos])
-        velocity = kin.point_velocities(self._fr, self._ee_moving, hand, qd)[0]
+        _, velocity = kin.end_effector_state(self._fr, qd)
         return SkeletonStep(**r.__dict__, velocity=velocity, joint_positions=q,
                             joint_velocities=qd)
 

@@ -147,9 +147,6 @@ class ArmTrackingTask(TrackingEpisodes):
         #: keyword arguments of trajectories.random_smooth for the default trajectories
         self.random_options = {**ARM_RANDOM_OPTIONS, **(random_options or {})}
         self.hands = workspace_hands(self._model, self.world)
-        _, self._ee_body, self._ee_pos = self._model.end_effector
-        kin = self.world.kin
-        self._ee_moving = kin.ancestors[[kin.body_index[self._ee_body]]].astype(np.float64)
         self._hand = self._velocity = np.zeros(3)
         self._init_episodes()
 
@@ -200,9 +197,7 @@ class ArmTrackingTask(TrackingEpisodes):
         w, kin = self.world, self.world.kin
         q, qd = w.joint_state()
         fr = kin.frames(q)
-        hand = kin.world_points(fr, [self._ee_body], [self._ee_pos])
-        self._hand = hand[0].copy()
-        self._velocity = kin.point_velocities(fr, self._ee_moving, hand, qd)[0]
+        self._hand, self._velocity = kin.end_effector_state(fr, qd)
         target = self.targets[self._step].copy()
         return TrackingStep(
             episode=self._episode, step=self._step, target=target, point_mass=self._hand.copy(),
