@@ -17,8 +17,6 @@ network:
   hidden_v: [32, 32]        # V(s)
   hidden_l: [32, 32]        # L(s); V and L need the same number of layers (fused)
   mu_slope: 0.1             # m of the reduced-slope logistic 1/(1+exp(-m x)) on mu's output
-  mu_bound: 0.0             # > 0: penalise mu's pre-activation x beyond +-mu_bound (objective.py,
-                            # term 4; config/agent_track.yaml uses it); 0 = off
   l_diag: softplus          # softplus | exp : strictly positive diagonal of L (+ l_diag_eps)
   l_diag_eps: 1.0e-4
   obs_normalize: true       # map the observation box to [-1, 1] before the networks (targets

@@ -13,18 +13,18 @@ observation:
   observation: [errors, point_mass, velocity, activations]   # muscle_sim_node/tracking_obs.py
   lookahead: 5
 learning:
-  lr: 0.01
-  lr_end: 0.0005
+  lr: 0.003                 # the reaching agent's 0.01 is too coarse for tracking: 3-4x the
+  lr_end: 0.00003           # error at 200k steps (docs/TRACKING.md); linear decay over the budget
   lr_decay_steps: 200000
-  gamma: 0.95               # a step's consequences last a few control periods, not an episode
+  gamma: 0.9                # a step's consequences last a few control periods, not an episode
   batch_size: 32
   warmup_steps: 200
   backward: cpp
 replay:
   hindsight: false          # true: each tracking episode is also relabelled with the path P took
                             # as the reference (TrackingEnv.relabel_path), one (observation,
-                            # excitation) pair per step for hindsight_bc; measured better on
-                            # 1 of 4 runs, worse on 3 (docs/TRACKING.md): off
+                            # excitation) pair per step for hindsight_bc; measured worse on
+                            # both seeds (docs/TRACKING.md): off
   hindsight_bc: 0.0         # with hindsight: the weight of the regression onto those pairs (1.0)
   hindsight_future: 0       # (reaching only: 'future' target points)
   hindsight_model: 0.0      # (reaching only: f(a) -> a target point)

@@ -353,7 +353,6 @@ class NAFAgent:
                      'unit_bounds': bool(np.all(self.action_low == 0.0)
                                          and np.all(self.action_high == 1.0)),
                      'hindsight_bc': c.hindsight_bc, 'hindsight_model': c.hindsight_model,
-                     'mu_bound': c.mu_bound,
                      'adam_eps': c.adam_eps, 'beta1': opt.betas[0], 'beta2': opt.betas[1],
                      'num_threads': c.num_threads, 'flush_denormal': c.flush_denormal},
             params=[p.detach() for p in self._params], exp_avgs=opt.exp_avgs,

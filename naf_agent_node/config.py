@@ -37,8 +37,6 @@ class AgentConfig:
     hidden_v: list[int] = field(default_factory=lambda: [32, 32])
     hidden_l: list[int] = field(default_factory=lambda: [32, 32])
     mu_slope: float = 0.1            # m in 1/(1+exp(-m x)), 0 < m
-    mu_bound: float = 0.0            # > 0: the objective's term 4, (|x| - mu_bound)_+^2 on mu's
-                                     # pre-activation x (objective.py); 0 = off
     l_diag: str = 'softplus'         # 'softplus' or 'exp' for L's (strictly positive) diagonal
     l_diag_eps: float = 1e-4         # added to the diagonal
     obs_normalize: bool = True       # map the observation box's bounds to [-1, 1] (unbounded
@@ -121,7 +119,6 @@ class AgentConfig:
              'hidden_v and hidden_l must have the same number of layers '
              '(V and L are fused layer by layer)')
         need(0 < self.mu_slope, 'mu_slope', 'must be > 0 (paper: 0 < m < 1)')
-        need(self.mu_bound >= 0, 'mu_bound', 'must be >= 0 (0 = off)')
         need(self.l_diag in ('softplus', 'exp'), 'l_diag', "must be 'softplus' or 'exp'")
         need(self.l_diag_eps > 0, 'l_diag_eps', 'must be > 0 (strictly positive diagonal)')
         need(self.lr > 0, 'lr', 'must be > 0')
@@ -203,6 +200,7 @@ RETIRED = {
     'target_update': lambda v, d: v == 'episode',
     'target_update_interval': lambda v, d: True,
     'tau': lambda v, d: True,
+    'mu_bound': lambda v, d: v == 0.0,
 }
 
 

@@ -101,7 +101,7 @@ class UpdateState:
     they are). The agent builds it (NAFAgent.update_state) and rebuilds it after anything
     replaces those tensors (a checkpoint load)."""
     options: dict               # obs_dim, act_dim, gamma, mu_slope, l_diag, l_diag_eps,
-                                # unit_bounds, hindsight_bc, hindsight_model, mu_bound,
+                                # unit_bounds, hindsight_bc, hindsight_model,
                                 # adam_eps, beta1, beta2, num_threads, flush_denormal
     params: list                # net.parameters() order (networks.NAFNet)
     exp_avgs: list

@@ -20,10 +20,6 @@ normalised). The terms:
    (the agent's: (h_i / max h)^2 for the observation box's half-ranges h), i.e. the error in
    the env's own units up to one factor: for a target beyond the domain the optimum is then
    the reachable point closest to it in metres, not in the box's anisotropic [-1, 1] scaling.
-4. mu_bound > 0: mean sum_i (|x_i| - mu_bound)_+^2 over the replay batch, x = mu's
-   pre-activation. Why: past the logistic's knee its gradient vanishes but Adam normalises it,
-   so a pre-activation pushed one way keeps drifting (to |x| ~ 10^4 on the arm's tracking
-   task), and a muscle stuck at 0 or 1 gets no gradient back; the bound pulls it back.
 """
 from __future__ import annotations
 
@@ -81,9 +77,6 @@ def losses(net: NAFNet, target: NAFNet, batch: torch.Tensor, pairs: torch.Tensor
     q, mu = q_value(net, s, (a - action_low) / action_scale, cfg)
     td = (q - y).square().mean()
     total, fit = td, None
-    if cfg.mu_bound > 0:
-        excess = (net.mu_forward(s).abs() - cfg.mu_bound).clamp_min(0.0)
-        total = total + excess.square().sum(1).mean()
     if pairs is not None:
         s_p, a_p = pairs[:, :d], pairs[:, d:]
         mu_p = logistic(net.mu_forward(s_p), cfg)

@@ -52,8 +52,7 @@ PAIRS = {'none': {}, 'bc': dict(hindsight_bc=0.7),
 
 
 @pytest.mark.parametrize('kw', [dict(), dict(l_diag='exp'),
-                                dict(hidden_mu=[8, 16], hidden_v=[16, 8], hidden_l=[12, 20]),
-                                dict(mu_bound=0.05)])
+                                dict(hidden_mu=[8, 16], hidden_v=[16, 8], hidden_l=[12, 20])])
 @pytest.mark.parametrize('n', [1, 6])
 @pytest.mark.parametrize('pairs', list(PAIRS))
 @pytest.mark.parametrize('with_pair_batch', [True, False])
@@ -69,8 +68,6 @@ def test_kernel_gradients_match_the_specification(kw, n, pairs, with_pair_batch)
     pair_rows = None if pair_idx is None else ag.replay.back_pairs.data[torch.from_numpy(pair_idx)]
     ref = objective.losses(ag.net, ag.target, batch, pair_rows, ag.config, ag._low_t, ag._scale_t,
                            ag._landing_w_t)
-    if ag.config.mu_bound:          # the bound's term is active on this batch
-        assert bool((ag.net.mu_forward(batch[:, :3]).abs() > ag.config.mu_bound).any())
     params = list(ag.net.parameters())
     ref_grads = torch.autograd.grad(ref.total, params, allow_unused=True)
     assert torch.allclose(loss_k, ref.td.detach(), rtol=1e-5, atol=1e-6)

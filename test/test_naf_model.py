@@ -237,7 +237,7 @@ IMPLEMENTED = {'l_input': 's', 'v_output_relu': False, 'l_scale': 1.0, 'l_preact
                'loss': 'mse', 'huber_delta': 1.0, 'grad_clip': 0.0, 'updates_per_step': 1,
                'policy_average': 0.0, 'hindsight_bc_loss': 'mse',
                'hindsight_model_batch': True, 'target_update': 'episode',
-               'target_update_interval': 1, 'tau': 0.005}
+               'target_update_interval': 1, 'tau': 0.005, 'mu_bound': 0.0}
 WITH_PAIRS = dict(hindsight=True, hindsight_bc=1.0, hindsight_model=2.0)
 
 
@@ -266,6 +266,7 @@ def test_stored_config_with_retired_keys_at_implemented_values_loads(base, extra
     ({}, {'target_update': 'soft'}, 'target_update'),
     ({}, {'updates_per_step': 4}, 'updates_per_step'),
     ({}, {'l_input': 'as'}, 'l_input'),
+    ({}, {'mu_bound': 60.0}, 'mu_bound'),
     (WITH_PAIRS, {'hindsight_bc_loss': 'bce'}, 'hindsight_bc_loss'),
     (WITH_PAIRS, {'hindsight_model_batch': False}, 'hindsight_model_batch'),
 ])

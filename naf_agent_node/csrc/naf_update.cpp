@@ -96,7 +96,6 @@ class UpdateKernel {
     unit_bounds_ = get<bool>(opt, "unit_bounds");
     hindsight_bc_ = get<double>(opt, "hindsight_bc");
     hindsight_model_ = get<double>(opt, "hindsight_model");
-    mu_bound_ = get<double>(opt, "mu_bound");
     adam_eps_ = get<double>(opt, "adam_eps");
     beta1_ = get<double>(opt, "beta1");
     beta2_ = get<double>(opt, "beta2");
@@ -314,10 +313,6 @@ class UpdateKernel {
     Tensor dv = dq.unsqueeze(1);
     if (n > 1) d_off.neg_();
     Tensor dout_vl = n > 1 ? at::cat({dv, d_dpre, d_off}, 1) : at::cat({dv, d_dpre}, 1);
-    if (mu_bound_ > 0) {  // d/dz of mean sum (|z| - mu_bound)_+^2 over the batch rows
-      Tensor z = out_mu.narrow(0, 0, bsz);
-      d_mu_pre.add_((z.abs() - mu_bound_).clamp_min_(0.0).mul_(z.sign()).mul_(2.0 / bsz));
-    }
     Tensor dout_mu = d_mu_pre;
     TL model_grads = f_zero_;  // no pair batch yet: the forward model stands still
     if (bc) {  // the pair rows (mu only): hindsight_bc, hindsight_model
@@ -404,7 +399,6 @@ class UpdateKernel {
   Tensor rows_, cols_, scatter_, rows_onehot_, low_, scale_, landing_w_, found_, one_;
   int64_t d_ = 0, n_ = 0;
   double gamma_ = 0, mu_slope_ = 0, l_diag_eps_ = 0, hindsight_bc_ = 0, hindsight_model_ = 0,
-         mu_bound_ = 0,
          adam_eps_ = 0, beta1_ = 0, beta2_ = 0;
   int64_t num_threads_ = 1;
   bool flush_denormal_ = true;
