@@ -39,7 +39,9 @@ CASES = {
 UNSEEN = ('square', 'rose')
 
 
-def train(env_name, seed, steps, config, overrides):
+def make_trainer(env_name, seed, config=None, overrides=()):
+    """(agent, env, trainer): a fresh agent on `env_name` with the config the env id selects
+    (or `config`) and the overrides, and the in-process trainer that runs them."""
     import torch
     from naf_agent_node.agent import NAFAgent
     from naf_agent_node.config import load_agent_config
@@ -49,7 +51,11 @@ def train(env_name, seed, steps, config, overrides):
     torch.set_num_threads(cfg.num_threads)
     env = make_agent_env(env_name, cfg)
     agent = NAFAgent.for_env(env, cfg, seed=seed)
-    trainer = Trainer(agent, env, None, seed=seed, progress=False)
+    return agent, env, Trainer(agent, env, None, seed=seed, progress=False)
+
+
+def train(env_name, seed, steps, config, overrides):
+    agent, env, trainer = make_trainer(env_name, seed, config, overrides)
     t = time.perf_counter()
     trainer.run(steps)
     wall = time.perf_counter() - t

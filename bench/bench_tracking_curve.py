@@ -32,20 +32,10 @@ def main():
     ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE')
     args = ap.parse_args()
     import numpy as np
-    import torch
-    from bench_tracking import CASES, Policy
+    from bench_tracking import CASES, Policy, make_trainer
     from muscle_sim_node.cmc import run_tracking
     from muscle_sim_node.trajectories import parse_spec
-    from naf_agent_node.agent import NAFAgent
-    from naf_agent_node.config import load_agent_config
-    from naf_agent_node.envutil import default_config_for, make_agent_env
-    from naf_agent_node.train import Trainer
-    env_id = args.env + '_track'
-    cfg = load_agent_config(default_config_for(env_id), args.set)
-    torch.set_num_threads(cfg.num_threads)
-    env = make_agent_env(env_id, cfg)
-    agent = NAFAgent.for_env(env, cfg, seed=args.seed)
-    trainer = Trainer(agent, env, None, seed=args.seed, progress=False)
+    agent, env, trainer = make_trainer(args.env + '_track', args.seed, overrides=args.set)
     task = env.unwrapped.task
     tests = [parse_spec(s, domain=task.domain, period=task.period) for s in CASES[args.env][:2]]
     vals = [task.random_trajectory(np.random.default_rng(50000 + i)) for i in range(8)]
@@ -60,7 +50,6 @@ def main():
                           'val_rms': round(float(np.sqrt(np.mean(np.square(val)))), 3),
                           'val_max': round(max(val), 3), 'wall': round(time.time() - t0)}),
               flush=True)
-        env.reset()
     env.close()
 
 

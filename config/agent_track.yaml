@@ -13,7 +13,7 @@ observation:
   observation: [errors, point_mass, velocity, activations]   # muscle_sim_node/tracking_obs.py
   lookahead: 5
 learning:
-  lr: 0.003                 # the reaching agent's 0.01 is too coarse for tracking: 3-4x the
+  lr: 0.003                 # the reaching agent's 0.01 is too coarse for tracking: 3-6x the
   lr_end: 0.00003           # error at 200k steps (docs/TRACKING.md); linear decay over the budget
   lr_decay_steps: 200000
   gamma: 0.9                # a step's consequences last a few control periods, not an episode
