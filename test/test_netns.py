@@ -179,7 +179,9 @@ def test_simulators_on_other_hosts(private_net, tmp_path):
         back = train('env_0', n_up)
         assert back[0]['episode'] > before_cut   # the same simulator, further on
         assert "simulator 'env_0' is back" in agent.output()
-        assert train('env_1', n_up), 'env_1 stopped when env_0 came back'
+        # env_1 may be inside a long episode when env_0's first two end: give it one episode's time
+        wait_for(lambda: alive() and len(train('env_1', n_up)) >= 1, 30,
+                 'env_1 episodes after env_0 came back (env_1 stopped?)')
         print(f'link cut: env_0 declared gone after {t_gone - t_cut:.2f} s (timeout '
               f'{SIM_TIMEOUT} s); {len(outage)} env_1-only episodes in {t_up - t_gone:.1f} s '
               f'down; env_0 episodes logged again {t_back - t_up:.2f} s after the link came up '
