@@ -62,6 +62,13 @@ exploration:                # Ornstein-Uhlenbeck noise on mu's output, reset eve
   ou_anneal_steps: 50000    # (docs/RESULTS.md): quieter late data = more consistent
                             # hindsight_bc pairs. Linear annealing over this many env steps
   ou_dt: 0.1
+targets:
+  observe_reachable: true   # a target beyond the motion domain is shown to the agent as the
+                            # domain's closest point (where P can at best come to rest; the
+                            # target itself inside the domain, so training on the paper's
+                            # targets is unchanged). Reward and success stay the target's.
+                            # docs/RESULTS.md section 5 (the paper's unseen scenario)
+  out_of_domain_share: 0.0  # share of training targets beyond the domain (section 5)
 curriculum:                 # d_thres curriculum (paper's discussion): the env applies it
   curriculum: false         # on: shrink d_thres x0.8 when 90 % of 100 episodes succeed
   curriculum_initial_threshold: 0.0   # 0 = start from the env's own threshold

@@ -297,7 +297,8 @@ class NafAgentNode(Node):
                 self.ended_from_copy += 1
                 self.on_episode_end(s, out.end)
         if s.tracking is None:
-            obs = from_point(fb.target).astype(np.float32)
+            obs = from_point(fb.reachable_target if self.agent.config.observe_reachable
+                             else fb.target).astype(np.float32)
         else:
             obs = s.tracking.observe(fb)
         report = StepReport(fb.episode, fb.step, obs,

@@ -221,7 +221,10 @@ class MuscleSimNode(Node):
             self.start_episode(None, ended=result)
 
     def publish_result(self, r, ended=None):
+        reachable = r.target if self.tracking or self.skeleton is not None else \
+            self.task.reachable_target
         msg = StepFeedback(episode=r.episode, step=r.step, target=to_point(r.target),
+                           reachable_target=to_point(reachable),
                            point_mass=to_point(r.point_mass), distance=float(r.distance),
                            reward=float(r.reward), terminal=bool(r.terminal),
                            truncated=bool(r.truncated),

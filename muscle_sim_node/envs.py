@@ -46,13 +46,18 @@ class MuscleEnv(gym.Env):
     metadata = {'render_modes': []}
 
     def __init__(self, layout: str | Layout = 'point2d_6', render_mode=None,
-                 out_of_domain_share: float = 0.0, **overrides):
+                 out_of_domain_share: float = 0.0, observe_reachable: bool = False,
+                 **overrides):
+        """observe_reachable: the observation is the point of the motion domain closest to
+        the target (MuscleTask.reachable_target) instead of the target: the two differ only
+        for a target beyond the domain; reward, success and info stay the target's."""
         if render_mode is not None:
             raise ValueError('MuscleEnv has no render modes; use the ROS node with RViz to view')
         self.render_mode = None
         lay = load_layout(layout, **overrides) if overrides or not isinstance(layout, Layout) \
             else layout
         self.task = MuscleTask(lay, out_of_domain_share=out_of_domain_share)
+        self.observe_reachable = bool(observe_reachable)
         self.layout = lay
         n = lay.num_muscles
         lo, hi = self.task.box
@@ -85,7 +90,8 @@ class MuscleEnv(gym.Env):
 
     def _obs(self, result):
         if result.step == 0:     # the target is constant within an episode
-            self._episode_obs = np.clip(result.target, self.observation_space.low,
+            seen = self.task.reachable_target if self.observe_reachable else result.target
+            self._episode_obs = np.clip(seen, self.observation_space.low,
                                         self.observation_space.high).astype(np.float32)
         return self._episode_obs.copy()
 
@@ -101,11 +107,11 @@ class MuscleEnv(gym.Env):
         super().reset(seed=seed)
         options = options or {}
         target = options.get('target')
-        beyond = False
-        if target is None:
+        beyond, sampled = False, target is None
+        if sampled:
             target, beyond = self.task.sample_target(self.np_random)
         result = self.task.reset(target, reset_point_mass=True if seed is not None else None,
-                                 beyond=beyond)
+                                 beyond=beyond, sampled=sampled)
         if seed is not None or self._first_episode is None:
             self._first_episode = result.episode
         return self._obs(result), self._info(result)

@@ -163,6 +163,7 @@ class MuscleTask:
         self._done = True
         self._started = False
         self._target = np.zeros(3)
+        self._reachable: np.ndarray | None = None
         self._distance = float('nan')
 
     # --- properties -------------------------------------------------------------------------
@@ -192,6 +193,15 @@ class MuscleTask:
     def target(self) -> np.ndarray:
         return self._target.copy()
 
+    @property
+    def reachable_target(self) -> np.ndarray:
+        """The point of the motion domain closest to the episode's target: the target itself
+        when it lies inside (MotionDomain.closest_reachable). Where P can settle nearest to a
+        target beyond the domain; computed once per episode, on first use."""
+        if self._reachable is None:
+            self._reachable = self.domain.closest_reachable(self._target)
+        return self._reachable.copy()
+
     def set_success_threshold(self, value: float):
         """Change d_thres (m) from the next step on (e.g. a curriculum that shrinks it)."""
         self._layout = self._layout.with_overrides(success_threshold=float(value))
@@ -213,16 +223,18 @@ class MuscleTask:
         return self.domain.sample(rng), False
 
     def reset(self, target: np.ndarray | None = None, *, reset_point_mass: bool | None = None,
-              beyond: bool = False) -> StepResult:
+              beyond: bool = False, sampled: bool = False) -> StepResult:
         """Start a new episode. target: (3,) m, or None to sample one (sample_target). Any
         finite target is accepted (also outside the domain: the out-of-domain test); in 2D its
         y is set to 0, the plane P moves in. beyond: the target came from sample_target's
         beyond-domain draw, so the episode is truncated after BEYOND_EPISODE_STEPS (a given
         target runs the layout's max_episode_steps). reset_point_mass overrides the layout's
         choice for this reset (None: layout.reset_point_mass; the very first episode always
-        starts from rest)."""
+        starts from rest). sampled: the target came from sample_target (so it is known to lie
+        inside the domain unless beyond)."""
         if target is None:
             target, beyond = self.sample_target()
+            sampled = True
         else:
             target = np.array(target, dtype=np.float64).reshape(-1)
             if target.shape != (3,) or not np.all(np.isfinite(target)):
@@ -240,6 +252,8 @@ class MuscleTask:
         self._step = 0
         self._done = False
         self._target = target
+        # a target sampled inside the domain is its own reachable point (no membership test)
+        self._reachable = target.copy() if sampled and not beyond else None
         self._max_steps = min(self._layout.max_episode_steps, BEYOND_EPISODE_STEPS) if beyond \
             else self._layout.max_episode_steps
         p = self.world.position

@@ -81,7 +81,9 @@ def make_agent_env(name: str, cfg, training: bool = False, **kwargs):
     with cfg.lookahead (muscle_sim_node.tracking_obs); any other env observes what it observes
     (ours: the target), so a config with another observation is refused (EnvError). With
     ``training``, a reaching env of ours draws cfg.out_of_domain_share of its targets beyond
-    its motion domain (an evaluation env never does)."""
+    its motion domain (an evaluation env never does); with cfg.observe_reachable it observes
+    the point of its domain closest to the target (envs without a motion domain: their own
+    observation)."""
     env = make_env(name, **kwargs)
     if is_tracking_env(env):
         u = env.unwrapped
@@ -96,14 +98,21 @@ def make_agent_env(name: str, cfg, training: bool = False, **kwargs):
                        f'observes the target only (observation components are for tracking '
                        f'envs, <layout>_track)')
     share = float(getattr(cfg, 'out_of_domain_share', 0.0)) if training else 0.0
-    if share:
-        task = getattr(env.unwrapped, 'task', None)
+    task = getattr(env.unwrapped, 'task', None)
+    has_domain = hasattr(task, 'reachable_target')     # a point-mass layout env of ours
+    if share and not has_domain:
         env.close()
-        if not hasattr(task, 'out_of_domain_share'):
-            raise EnvError(f'out_of_domain_share={share}: {name!r} has no motion domain to draw '
-                           f'targets beyond (a point-mass layout env of muscle_sim_node has); '
-                           f'--set out_of_domain_share=0')
-        env = make_env(name, out_of_domain_share=share, **kwargs)
+        raise EnvError(f'out_of_domain_share={share}: {name!r} has no motion domain to draw '
+                       f'targets beyond (a point-mass layout env of muscle_sim_node has); '
+                       f'--set out_of_domain_share=0')
+    extra = {}
+    if share:
+        extra['out_of_domain_share'] = share
+    if has_domain and getattr(cfg, 'observe_reachable', False):
+        extra['observe_reachable'] = True
+    if extra:
+        env.close()
+        env = make_env(name, **extra, **kwargs)
     return env
 
 

@@ -212,7 +212,8 @@ def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple |
     directions with no room). The point mass should end where the domain is closest to the
     target: we report the gap |P_final - closest_reachable(T)| (and, for reference,
     |P_final - T| and |closest_reachable(T) - T|). A muscle_sim_node reaching env only (it
-    has a layout, hence a motion domain)."""
+    has a layout, hence a motion domain); one made with observe_reachable shows the policy
+    closest_reachable(T) instead of T."""
     layout = getattr(env.unwrapped, 'layout', None)
     if layout is None:
         return {'skipped': 'the env has no layout, hence no motion domain (muscle_sim_node.domain)'}
@@ -235,7 +236,11 @@ def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple |
             obs, info = env.reset(seed=seed + ep, options={'target': target.tolist()})
         except TypeError:
             return {'skipped': 'env.reset does not accept options={"target": ...}'}
-        if not np.allclose(np.asarray(obs)[:3], target, atol=1e-6):
+        # an env that observes the reachable point (observe_reachable) shows it, not the target
+        observes_c = getattr(env.unwrapped, 'observe_reachable', False)
+        c = env.unwrapped.task.reachable_target if observes_c else dom.closest_reachable(target)
+        seen = c if observes_c else target
+        if not np.allclose(np.asarray(obs)[:3], seen, atol=1e-6):
             return {'skipped': 'env.reset ignored options["target"]'}
         last = info
         while True:
@@ -243,7 +248,6 @@ def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple |
             if term or trunc:
                 break
         p = np.asarray(last['point_mass'], dtype=np.float64)
-        c = dom.closest_reachable(target)
         gaps.append(float(np.linalg.norm(p - c)))
         dists.append(float(np.linalg.norm(p - target)))
         floor.append(float(np.linalg.norm(c - target)))

@@ -173,3 +173,35 @@ def test_training_envs_draw_the_configs_out_of_domain_share():
         make_agent_env('Pendulum-v1', cfg, training=True)
     with pytest.raises(ConfigError, match='out_of_domain_share'):
         load_agent_config(None, ['out_of_domain_share=1.0'])
+
+
+def test_agents_observe_the_reachable_point_where_the_config_says_so():
+    """observe_reachable (shipped on in config/agent.yaml, off by default): a reaching env of
+    ours shows the agent the domain's closest point to each target, also in the unseen-scenario
+    test (which runs, not skipped); an env without a motion domain observes as it always does."""
+    from muscle_sim_node.domain import domain_for
+    from naf_agent_node.envutil import make_agent_env
+    from naf_agent_node.evaluation import out_of_domain_test
+    from naf_agent_node.envutil import default_config_for
+    shipped = load_agent_config(default_config_for('point3d_8'))
+    from naf_agent_node.config import AgentConfig
+    assert shipped.observe_reachable and not AgentConfig().observe_reachable
+    env = make_agent_env('point3d_8', shipped)
+    assert env.unwrapped.observe_reachable
+    plain = make_agent_env('point3d_8', AgentConfig())
+    assert not plain.unwrapped.observe_reachable
+    plain.close()
+    dom = domain_for(env.unwrapped.layout)
+    seen = []
+
+    def policy(obs):
+        seen.append(np.asarray(obs, np.float64))
+        return np.zeros(env.action_space.shape, np.float32)
+    res = out_of_domain_test(env, policy, episodes=3)
+    assert res['n'] == 3 and 'skipped' not in res, res
+    for obs in seen:
+        assert dom.contains(obs[None], tol=1e-6)[0]                # never beyond the domain
+    env.close()
+    pendulum = make_agent_env('Pendulum-v1', shipped)
+    assert not hasattr(pendulum.unwrapped, 'observe_reachable')
+    pendulum.close()

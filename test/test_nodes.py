@@ -77,6 +77,8 @@ def test_plain_client_reaches_target_with_static_optimisation(sim_factory, clien
     c.spin_until(lambda: any(f.episode == episode and f.step == 0 for f in c.feedback), 10, 'step 0')
     first = [f for f in c.feedback if f.episode == episode and f.step == 0][-1]
     assert np.allclose([first.target.x, first.target.y, first.target.z], target, atol=1e-9)
+    r = first.reachable_target                      # inside the domain: the target itself
+    assert [r.x, r.y, r.z] == [first.target.x, first.target.y, first.target.z]
     excitation = controller.excitation(target)
     prev = first
     for step in range(0, 20):
@@ -94,6 +96,59 @@ def test_plain_client_reaches_target_with_static_optimisation(sim_factory, clien
     # After the terminal step the next episode starts by itself.
     c.spin_until(lambda: any(f.episode == episode + 1 and f.step == 0 for f in c.feedback), 10,
                  'the next episode')
+    # A target beyond the domain: the feedback says where P can at best come to rest.
+    from muscle_sim_node.domain import domain_for
+    far = [0.09, 0.0, 0.0]
+    response = c.reset(far)
+    assert response.success, response.message
+    r = response.feedback.reachable_target
+    closest = domain_for(load_layout('point2d_6')).closest_reachable(far)
+    assert np.allclose([r.x, r.y, r.z], closest, atol=1e-6) and np.linalg.norm(closest - far) > 0.01
+
+
+def test_agent_node_acts_on_the_reachable_point_of_a_target_beyond_the_domain(
+        sim_factory, client, tmp_path):
+    """With observe_reachable (the shipped config) the agent node answers a target beyond the
+    domain as it would the domain's closest point (StepFeedback.reachable_target), the
+    observation the in-process env gives."""
+    from muscle_naf.ros_common import STREAM_QOS
+    from muscle_naf_msgs.msg import MuscleExcitation
+    from naf_agent_node.agent import NAFAgent
+    from naf_agent_node.config import load_agent_config
+    from naf_agent_node.envutil import default_config_for, make_agent_env
+    cfg = load_agent_config(default_config_for('point2d_6'))
+    assert cfg.observe_reachable
+    env = make_agent_env('point2d_6', cfg)
+    agent = NAFAgent.for_env(env, cfg, seed=5)
+    ckpt = tmp_path / 'agent.pt'
+    agent.save(ckpt)
+    sim_factory('point2d_6', '-p', 'seed:=3')
+    proc = start_node('naf_agent_node', '-p', 'mode:=act', '-p', f'checkpoint:={ckpt}',
+                      '-p', f'run_dir:={tmp_path / "run"}')
+    try:
+        c = client()
+        sent = []
+        c.node.create_subscription(MuscleExcitation, 'excitation', sent.append, STREAM_QOS)
+        c.wait_ready()
+        c.spin_until(lambda: sent, 60, 'the agent driving the simulator')
+        far = env.unwrapped.domain.sample_beyond(np.random.default_rng(2), env.unwrapped.task.box)[0]
+        response = c.reset(far)
+        assert response.success, response.message
+        e = response.feedback.episode
+        msg = c.spin_until(lambda: next((m for m in sent if (m.episode, m.step) == (e, 0)), None),
+                           10, 'the answer to the new episode')
+        r = response.feedback.reachable_target
+        reachable = np.array([r.x, r.y, r.z])
+        assert np.linalg.norm(reachable - far) > 1e-3
+        obs, _ = env.reset(seed=0, options={'target': far.tolist()})
+        assert np.allclose(obs, reachable, atol=1e-7)                # what the env shows
+        expect = agent.act(reachable.astype(np.float32), explore=False)
+        assert np.allclose(msg.excitation, expect, atol=1e-6)
+        assert not np.allclose(expect, agent.act(far.astype(np.float32), explore=False), atol=1e-6)
+    finally:
+        env.close()
+        out = stop(proc)
+        assert proc.returncode == 0, out[-3000:]
 
 
 def test_truncation_at_step_limit_and_params_file_honoured(sim_factory, client):

@@ -245,3 +245,42 @@ def test_out_of_domain_share_of_sampled_targets():
             r = mixed.step(np.zeros(lay.num_muscles))
             n += 1
         assert r.truncated and not r.terminal and n == steps
+
+
+def test_reachable_target_is_the_target_inside_and_the_closest_edge_point_beyond(task):
+    """reachable_target: the target itself inside the domain; for a target beyond it, a
+    point on the domain's edge no farther from the target than any of the edge's sampled
+    points; one per episode."""
+    inside = task.reset(target=[0.01, 0.0, -0.01]).target
+    assert task.domain.contains(inside)
+    assert np.array_equal(task.reachable_target, inside)
+    far = task.reset(target=[0.09, 0.0, 0.0]).target
+    c = task.reachable_target
+    assert not np.allclose(c, far) and c[1] == 0.0
+    assert abs(float(task.domain.margin(c[None])[0])) < 1e-6      # on the edge
+    edge = task.domain.boundary_points()
+    assert np.linalg.norm(c - far) <= np.min(np.linalg.norm(edge - far, axis=1)) + 1e-9
+    assert np.array_equal(task.reachable_target, c)
+    task.reset(target=inside)
+    assert np.array_equal(task.reachable_target, inside)        # the next episode's own
+
+
+def test_env_observing_the_reachable_point_scores_the_target():
+    """MuscleEnv(observe_reachable=True) observes the reachable point; reward, distance and
+    success stay the target's. Inside the domain both observations are the target's."""
+    from muscle_sim_node.envs import MuscleEnv
+    seen, plain = MuscleEnv('point2d_6', observe_reachable=True), MuscleEnv('point2d_6')
+    far = seen.domain.sample_beyond(np.random.default_rng(5), seen.task.box)[0].tolist()
+    o1, i1 = seen.reset(seed=3, options={'target': far})
+    o2, i2 = plain.reset(seed=3, options={'target': far})
+    c = seen.task.reachable_target
+    assert np.allclose(o1, c, atol=1e-7) and np.allclose(o2, far, atol=1e-7)
+    a = np.full(6, 0.3, dtype=np.float32)
+    s1, s2 = seen.step(a), plain.step(a)
+    assert s1[1:3] == s2[1:3] and s1[4]['distance'] == s2[4]['distance']
+    assert np.allclose(s1[0], c, atol=1e-7)
+    o1, _ = seen.reset(seed=4)
+    o2, _ = plain.reset(seed=4)
+    assert np.array_equal(o1, o2)                                 # a sampled target: inside
+    seen.close()
+    plain.close()

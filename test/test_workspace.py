@@ -3,10 +3,11 @@ import os
 import pathlib
 import signal
 import subprocess
+import time
 
 import pytest
 
-from ros_helpers import ROOT, executable, ros_env, start_python, stop
+from ros_helpers import ROOT, executable, ros_env, start_python, stop, wait_for
 
 EXECUTABLES = ['muscle_sim_node', 'naf_agent_node', 'episode_recorder', 'muscle_naf_bringup']
 
@@ -154,16 +155,21 @@ def test_reset_episode_service_types_roundtrip_serialization():
     ('episode_recorder', ['--ros-args', '-p', 'output_dir:={tmp}']),
 ])
 def test_executable_starts_runs_and_stops_cleanly(executable, args, tmp_path):
-    """Start each node the way `ros2 run` does, check it stays up, stop it with Ctrl-C."""
+    """Start each node the way `ros2 run` does, check it stays up, stop it with Ctrl-C. It is
+    up once it has logged as its node (imports take seconds on a loaded machine)."""
     argv = [str(resolve_like_ros2run(executable))] + [a.format(tmp=tmp_path) for a in args]
-    proc = subprocess.Popen(argv, env=ros_env(), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+    log = tmp_path / 'output.log'
+    with open(log, 'w') as f:
+        proc = subprocess.Popen(argv, env=ros_env(), stdout=f, stderr=subprocess.STDOUT,
+                                text=True, cwd=tmp_path)
     try:
-        proc.wait(timeout=4)
-    except subprocess.TimeoutExpired:
-        pass  # still running: what a node should do
-    assert proc.poll() is None, f'{executable} exited early:\n{proc.communicate()[0]}'
-    out = stop(proc, signal.SIGINT)
+        wait_for(lambda: proc.poll() is not None or f'[{executable}]' in log.read_text(), 60,
+                 what=f'{executable} to log as its node')
+        time.sleep(1.0)
+        assert proc.poll() is None, f'{executable} exited early:\n{log.read_text()}'
+    finally:
+        stop(proc, signal.SIGINT)
+    out = log.read_text()
     assert proc.returncode == 0, f'{executable} exited with {proc.returncode}:\n{out}'
     assert 'Traceback' not in out, out
 

@@ -8,6 +8,10 @@ uint32 step
 # Target position in frame world (m); in a tracking episode r_k, the trajectory's point at
 # this step.
 geometry_msgs/Point target
+# The point of the motion domain (where P can come to rest) closest to target, frame world
+# (m): target itself when it lies inside; where a target beyond the domain can at best be
+# reached. Equal to target in tracking episodes and on skeleton models.
+geometry_msgs/Point reachable_target
 # Point-mass position in frame world (m), after this step.
 geometry_msgs/Point point_mass
 # Euclidean distance |point_mass - target| (m).
