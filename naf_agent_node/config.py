@@ -85,7 +85,7 @@ class AgentConfig:
     out_of_domain_share: float = 0.0  # share of training episodes (a reaching env of ours)
                                      # whose target lies beyond the motion domain (the paper's
                                      # unseen scenario; MuscleTask.sample_target); 0: all inside
-    observe_reachable: bool = False  # a reaching env of ours (and the ROS simulator) shows the
+    observe_reachable: bool = False  # a reaching env of ours (and the ROS agent node) shows the
                                      # agent the point of the motion domain closest to the
                                      # target (MuscleTask.reachable_target): the target itself
                                      # inside the domain; envs without a domain: unchanged
