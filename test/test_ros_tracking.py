@@ -350,6 +350,8 @@ def test_goal_rmse_equals_the_in_process_run_of_the_same_checkpoint(server):
     assert r.rmse == local.rmse and r.max_error == local.max_error
     ex = np.array(r.excitations).reshape(k, 6)
     assert np.allclose(ex, local.excitation[1:], atol=1e-7)
+    # feedback and result travel apart: the last feedback may be taken after the result
+    user.spin_until(lambda: len(user.feedback) >= k, 5, 'the last feedback')
     assert [f.index for f in user.feedback] == list(range(1, k + 1))
     assert all(f.steps == k for f in user.feedback)
     err = np.linalg.norm(local.achieved[1:] - local.target[1:], axis=1)
