@@ -64,8 +64,9 @@ def test_make_vec_steps_through_autoreset(env_id, mode):
 
 
 @pytest.mark.parametrize('env_id', PAPER_ENVS)
-def test_sb3_sac_learns_with_logging(env_id):
-    """The issue's failure: SB3's dump_logs read our info['episode'] as Monitor's dict."""
+def test_sb3_sac_learns_with_logging(env_id, tmp_path, monkeypatch):
+    """SB3's dump_logs reads info['episode'] as Monitor's dict: ours must not use that key."""
+    monkeypatch.setenv('SB3_LOGDIR', str(tmp_path))   # SB3's logger makes a folder per run
     env = gym.make(env_id, max_episode_steps=25)
     model = sb3.SAC('MlpPolicy', env, learning_starts=50, batch_size=32, seed=0, device='cpu',
                     policy_kwargs={'net_arch': [16, 16]}, verbose=0)

@@ -154,9 +154,10 @@ def test_success_terminates_through_the_wrapper():
 
 @pytest.mark.parametrize('env_id, algo', [('point2d_6', 'SAC'), ('point2d_6', 'TD3'),
                                            ('point3d_8', 'SAC')])   # both algorithms; 2D, 3D
-def test_sb3_her_trains_with_logging(env_id, algo):
+def test_sb3_her_trains_with_logging(env_id, algo, tmp_path, monkeypatch):
     sb3 = pytest.importorskip('stable_baselines3')
     from stable_baselines3 import HerReplayBuffer
+    monkeypatch.setenv('SB3_LOGDIR', str(tmp_path))   # SB3's logger makes a folder per run
     env = MuscleGoalEnv(gym.make(env_id, max_episode_steps=25), normalize=True)
     model = getattr(sb3, algo)(
         'MultiInputPolicy', env, learning_starts=50, batch_size=32, seed=0, device='cpu',
