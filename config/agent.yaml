@@ -3,7 +3,8 @@
 # and what each difference buys: observations scaled to [-1, 1], hindsight relabelling
 # ('final' + 4 'future' copies per step), a linear lr decay, a regression of mu onto
 # (achieved position, excitation) pairs (hindsight_bc), a 128-wide mu, a quieter late OU
-# noise, and mu trained through a forward model learned from the same pairs (hindsight_model).
+# noise, and mu trained through a forward model learned from the same pairs (hindsight_model),
+# also on the targets the model predicts at the domain's edge (hindsight_model_edge).
 # The update runs in C++ (backward: cpp) and, in the in-process trainer, on its own thread
 # while the env steps (pipeline: true); backward: autograd is the same maths through autograd.
 # Read by `python -m naf_agent_node.train` and by the ROS agent node (naf_agent_node).
@@ -52,6 +53,12 @@ replay:                     # dual buffer: episode buffer -> back buffer at epis
                             # this term dominates mu's gradient (docs/RESULTS.md); the
                             # NAF-only figures are one --set away (hindsight_model=0)
   hidden_model: [128, 128]  # f's hidden ReLU layers
+  hindsight_model_edge: 32  # + the distal teacher on 32 targets per update that f predicts for
+                            # excitations mostly at 0 or 1: the domain's edge, where targets
+                            # beyond it land (observe_reachable) and which targets drawn inside
+                            # it never show mu. 0 or hindsight_model 0 = off (docs/RESULTS.md
+                            # sections 2.8 and 5)
+  hindsight_model_edge_bound: 0.9   # each such excitation at 0 or 1 with this probability
   buffer_capacity: 50000
   episode_buffer_capacity: 5000
 exploration:                # Ornstein-Uhlenbeck noise on mu's output, reset every episode

@@ -229,20 +229,36 @@ class NAFAgent:
         if not self.ready():
             return None
         self._thread_setup()
-        idx, pair_idx = self.replay.sample(self._srng, self.config.batch_size)
+        idx, pair_idx, edge = self._sample()
         with flushing_denormals(self.config.flush_denormal):
             if self._kernel is not None:    # the whole update in C++ (GIL released)
                 return self._kernel_result(
-                    self._kernel.update(*self._kernel_args(idx, pair_idx)), pair_idx is not None)
-            return self._autograd_update(idx, pair_idx)
+                    self._kernel.update(*self._kernel_args(idx, pair_idx, edge)),
+                    pair_idx is not None)
+            return self._autograd_update(idx, pair_idx, edge)
 
-    def _autograd_update(self, idx, pair_idx) -> dict:
+    def _sample(self):
+        """An update's rows: replay indices, pair indices (None before the pair ring holds a
+        batch) and the distal teacher's edge excitations (None unless hindsight_model_edge
+        and pairs; objective.py), all from the sampling generator."""
+        c = self.config
+        idx, pair_idx = self.replay.sample(self._srng, c.batch_size)
+        edge = None
+        if pair_idx is not None and c.hindsight_model > 0 and c.hindsight_model_edge > 0:
+            shape = (c.hindsight_model_edge, self.act_dim)
+            a = self._srng.random(shape)
+            at_bound = self._srng.random(shape) < c.hindsight_model_edge_bound
+            a = np.where(at_bound, (self._srng.random(shape) < 0.5).astype(np.float64), a)
+            edge = torch.from_numpy(a.astype(np.float32))
+        return idx, pair_idx, edge
+
+    def _autograd_update(self, idx, pair_idx, edge) -> dict:
         """objective.losses differentiated by autograd, then the guarded Adam step."""
         batch = self.replay.back.data[torch.from_numpy(idx)]
         pairs = None if pair_idx is None else \
             self.replay.back_pairs.data[torch.from_numpy(pair_idx)]
         terms = objective.losses(self.net, self.target, batch, pairs, self.config,
-                                 self._low_t, self._scale_t, self._landing_w_t)
+                                 self._low_t, self._scale_t, self._landing_w_t, edge)
         grads = torch.autograd.grad(terms.total, self._params, allow_unused=True)
         # parameters the loss did not reach (the forward model before a pair batch): zeros
         grads = [torch.zeros_like(p) if g is None else g for g, p in zip(grads, self._params)]
@@ -269,8 +285,8 @@ class NAFAgent:
         if self._kernel is None:
             self._pending = ('done', self.update())
             return True
-        idx, pair_idx = self.replay.sample(self._srng, self.config.batch_size)
-        self._kernel.start(*self._kernel_args(idx, pair_idx))
+        idx, pair_idx, edge = self._sample()
+        self._kernel.start(*self._kernel_args(idx, pair_idx, edge))
         self._pending = ('kernel', pair_idx is not None)
         return True
 
@@ -317,9 +333,9 @@ class NAFAgent:
     def _where(self) -> str:
         return f'at step {self.total_steps} (update {self.updates})'
 
-    def _kernel_args(self, idx, pair_idx) -> tuple:
+    def _kernel_args(self, idx, pair_idx, edge) -> tuple:
         return (torch.from_numpy(idx), None if pair_idx is None else torch.from_numpy(pair_idx),
-                self.current_lr())
+                edge, self.current_lr())
 
     def _kernel_result(self, stats: list, had_pairs: bool) -> dict:
         loss, q, nonfinite, model_fit = stats

@@ -56,6 +56,12 @@ class AgentConfig:
                                      # pairs, and mu is pulled to minimise ||f(mu(s)) - s||^2 on
                                      # the pairs' and the replay batch's observations
     hidden_model: list[int] = field(default_factory=lambda: [128, 128])   # f's hidden layers
+    hindsight_model_edge: int = 0    # > 0 (with hindsight_model): the distal teacher also on
+                                     # this many targets per update that f predicts for
+                                     # excitations drawn at the action box's faces (the
+                                     # domain's edge; objective.py)
+    hindsight_model_edge_bound: float = 0.9   # each such excitation at 0 or 1 with this
+                                     # probability, else uniform in between
     backward: str = 'autograd'       # 'autograd': the objective's specification differentiated
                                      # by autograd (reference) | 'cpp': the same gradients by
                                      # hand in C++, GIL released (built on first use; falls
@@ -124,6 +130,9 @@ class AgentConfig:
              '(V and L are fused layer by layer)')
         need(0 < self.mu_slope, 'mu_slope', 'must be > 0 (paper: 0 < m < 1)')
         need(self.l_diag in ('softplus', 'exp'), 'l_diag', "must be 'softplus' or 'exp'")
+        need(self.hindsight_model_edge >= 0, 'hindsight_model_edge', 'must be >= 0')
+        need(0.0 <= self.hindsight_model_edge_bound <= 1.0, 'hindsight_model_edge_bound',
+             'must be in [0, 1]')
         need(self.l_diag_eps > 0, 'l_diag_eps', 'must be > 0 (strictly positive diagonal)')
         need(self.lr > 0, 'lr', 'must be > 0')
         need(self.lr_end >= 0, 'lr_end', 'must be >= 0 (0 = constant lr)')

@@ -20,6 +20,12 @@ normalised). The terms:
    (the agent's: (h_i / max h)^2 for the observation box's half-ranges h), i.e. the error in
    the env's own units up to one factor: for a target beyond the domain the optimum is then
    the reachable point closest to it in metres, not in the box's anisotropic [-1, 1] scaling.
+   With edge excitations a_e (``hindsight_model_edge`` rows per update, each component at 0 or
+   1 with probability ``hindsight_model_edge_bound``, else uniform; the agent draws them) the
+   teacher has a third block, mean ||f(mu(s_e)) - s_e||_w^2 on the targets s_e = f(a_e) the
+   frozen model predicts for them: the domain's edge and its neighbourhood, where a point
+   needs excitations at their bounds and which targets drawn inside the domain (and the pairs
+   of an agent that reaches them) almost never show mu.
 """
 from __future__ import annotations
 
@@ -66,9 +72,11 @@ def q_value(net: NAFNet, s: torch.Tensor, a_unit: torch.Tensor, cfg: AgentConfig
 
 def losses(net: NAFNet, target: NAFNet, batch: torch.Tensor, pairs: torch.Tensor | None,
            cfg: AgentConfig, action_low: torch.Tensor, action_scale: torch.Tensor,
-           landing_weight: torch.Tensor | None = None) -> Losses:
+           landing_weight: torch.Tensor | None = None, edge: torch.Tensor | None = None
+           ) -> Losses:
     """The objective on a replay batch (and, once the pair ring holds a batch, the pairs).
-    landing_weight: the distal teacher's per-dimension weights w (None: all 1)."""
+    landing_weight: the distal teacher's per-dimension weights w (None: all 1); edge: the edge
+    excitations a_e in [0, 1] (term 3; None: no such block)."""
     d, n = net.obs_dim, net.act_dim
     s, a = batch[:, :d], batch[:, d:d + n]
     r, not_done, s2 = batch[:, d + n], batch[:, d + n + 1], batch[:, d + n + 2:]
@@ -87,7 +95,11 @@ def losses(net: NAFNet, target: NAFNet, batch: torch.Tensor, pairs: torch.Tensor
             frozen = ([w.detach() for w in net.model_weights],
                       [b.detach() for b in net.model_biases])
             w = 1.0 if landing_weight is None else landing_weight
+            blocks = [(mu_p, s_p), (mu, s)]
+            if edge is not None:
+                s_e = mlp(edge, *frozen)
+                blocks.append((logistic(net.mu_forward(s_e), cfg), s_e))
             teacher = sum(((mlp(m, *frozen) - obs).square() * w).sum(1).mean()
-                          for m, obs in ((mu_p, s_p), (mu, s)))
+                          for m, obs in blocks)
             total = total + fit + cfg.hindsight_model * teacher
     return Losses(total, td, q, fit)

@@ -1,4 +1,5 @@
 """NAF agent mechanics: target updates, dual buffer, OU schedule, streams, checkpoints, guards."""
+import dataclasses
 import threading
 
 import numpy as np
@@ -7,7 +8,7 @@ import torch
 
 from naf_agent_node import kernel
 from naf_agent_node.agent import CheckpointError, NAFAgent, NonFiniteError
-from naf_agent_node.config import AgentConfig
+from naf_agent_node.config import AgentConfig, ConfigError
 from learner_helpers import back_rows as _rows, fill as _fill
 
 torch.set_num_threads(1)
@@ -389,6 +390,48 @@ def test_updates_before_the_pair_ring_holds_a_batch_leave_the_forward_model_alon
     episode(pairs=10)
     out = ag.update()
     assert np.isfinite(out['model_loss']) and not _same(model0, list(ag.net.model_weights))
+
+
+def test_the_distal_teachers_edge_excitations(tmp_path):
+    """hindsight_model_edge: each update with pairs draws that many excitations, each
+    component at 0 or 1 with probability hindsight_model_edge_bound (objective.py, term 3),
+    from the agent's sampling generator (checkpointed: a loaded agent draws the same); none
+    before the pair ring holds a batch, and none without the option, whose generator then
+    draws the same indices as with it (the edge draw comes after them)."""
+    cfg = AgentConfig(warmup_steps=0, batch_size=16, hindsight=True, hindsight_model=10.0,
+                      hidden_model=[8, 8], hindsight_model_edge=400,
+                      hindsight_model_edge_bound=0.75)
+    ag = NAFAgent(2, 3, cfg, seed=0, obs_low=[-0.1, -0.1], obs_high=[0.1, 0.1])
+    plain = NAFAgent(2, 3, dataclasses.replace(cfg, hindsight_model_edge=0), seed=0,
+                     obs_low=[-0.1, -0.1], obs_high=[0.1, 0.1])
+    def episode(pairs):
+        rng = np.random.default_rng(pairs)
+        for agent in (ag, plain):
+            for i in range(20):
+                a = rng.uniform(0.2, 0.8, 3)
+                agent.observe(_plant(a), a, 5.0, _plant(a), True)
+                if i < pairs:
+                    agent.observe_achieved(_plant(a), a)
+            agent.end_episode()
+    episode(pairs=8)
+    assert ag._sample()[2] is None is plain._sample()[2]  # 8 pairs < batch: no pair batch
+    episode(pairs=20)
+    ag.save(tmp_path / 'edge.pt')
+    idx, pair_idx, edge = ag._sample()
+    assert pair_idx is not None and edge.shape == (400, 3) and edge.dtype == torch.float32
+    at_bound = ((edge == 0) | (edge == 1)).float().mean().item()
+    assert 0.7 < at_bound < 0.8 and ((edge >= 0) & (edge <= 1)).all()
+    assert 0.4 < (edge == 1).float().sum().item() / ((edge == 0) | (edge == 1)).sum().item() < 0.6
+    again = NAFAgent.load(tmp_path / 'edge.pt')._sample()
+    assert np.array_equal(again[0], idx) and torch.equal(again[2], edge)
+    p_idx, p_pairs, p_edge = plain._sample()
+    assert p_edge is None and np.array_equal(p_idx, idx) and np.array_equal(p_pairs, pair_idx)
+    no_model = NAFAgent(2, 3, dataclasses.replace(cfg, hindsight_model=0.0), seed=0)
+    assert no_model.config.hindsight_model_edge == 400 and len(no_model.net.model_weights) == 0
+    for bad in ('hindsight_model_edge=-1', 'hindsight_model_edge_bound=1.5'):
+        key, value = bad.split('=')
+        with pytest.raises(ConfigError, match=key):
+            dataclasses.replace(cfg, **{key: type(getattr(cfg, key))(value)}).validate()
 
 
 def test_hindsight_model_learns_the_forward_map_and_steers_mu_through_it(tmp_path):

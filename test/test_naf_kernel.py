@@ -48,7 +48,9 @@ def _filled(n, d=3, rows=200, pairs=100, seed=2, low=0.0, high=1.0, backward='cp
 
 PAIRS = {'none': {}, 'bc': dict(hindsight_bc=0.7),
          'model': dict(hindsight_model=1.3, hidden_model=[8, 16]),
-         'bc+model': dict(hindsight_bc=0.7, hindsight_model=1.3, hidden_model=[8, 16])}
+         'bc+model': dict(hindsight_bc=0.7, hindsight_model=1.3, hidden_model=[8, 16]),
+         'bc+model+edge': dict(hindsight_bc=0.7, hindsight_model=1.3, hidden_model=[8, 16],
+                               hindsight_model_edge=7, hindsight_model_edge_bound=0.6)}
 
 
 @pytest.mark.parametrize('kw', [dict(), dict(l_diag='exp'),
@@ -62,12 +64,17 @@ def test_kernel_gradients_match_the_specification(kw, n, pairs, with_pair_batch)
     ag = _filled(n, low=low, high=high, **kw, **PAIRS[pairs])
     idx = np.arange(0, 64, 2)
     pair_idx = np.arange(5, 29) if with_pair_batch and pairs != 'none' else None
+    edge = None
+    if pair_idx is not None and 'edge' in pairs:   # the agent's draw: components at 0, 1, between
+        edge = ag._sample()[2]
+        assert edge.shape == (7, n) and ((edge == 0) | (edge == 1)).any() and \
+            ((edge > 0) & (edge < 1)).any()
     grads, loss_k, q_k, fit_k = ag._kernel.gradients(
-        torch.from_numpy(idx), None if pair_idx is None else torch.from_numpy(pair_idx))
+        torch.from_numpy(idx), None if pair_idx is None else torch.from_numpy(pair_idx), edge)
     batch = ag.replay.back.data[torch.from_numpy(idx)]
     pair_rows = None if pair_idx is None else ag.replay.back_pairs.data[torch.from_numpy(pair_idx)]
     ref = objective.losses(ag.net, ag.target, batch, pair_rows, ag.config, ag._low_t, ag._scale_t,
-                           ag._landing_w_t)
+                           ag._landing_w_t, edge)
     params = list(ag.net.parameters())
     ref_grads = torch.autograd.grad(ref.total, params, allow_unused=True)
     assert torch.allclose(loss_k, ref.td.detach(), rtol=1e-5, atol=1e-6)
@@ -86,7 +93,7 @@ def test_kernel_gradients_match_the_specification(kw, n, pairs, with_pair_batch)
         assert torch.allclose(gk, g, rtol=1e-4, atol=1e-6), (gk - g).abs().max()
 
 
-@pytest.mark.parametrize('pairs', ['none', 'bc+model'])
+@pytest.mark.parametrize('pairs', ['none', 'bc+model', 'bc+model+edge'])
 def test_kernel_updates_track_the_specification(tmp_path, pairs):
     """The same agent stepped 40 times by the kernel and by backward='autograd': the same
     stats and weights up to float rounding. The two order some ops differently, and Adam

@@ -186,6 +186,8 @@ def test_agents_observe_the_reachable_point_where_the_config_says_so():
     shipped = load_agent_config(default_config_for('point3d_8'))
     from naf_agent_node.config import AgentConfig
     assert shipped.observe_reachable and not AgentConfig().observe_reachable
+    # and mu is taught to land on the domain's edge (objective.py, term 3)
+    assert shipped.hindsight_model > 0 and shipped.hindsight_model_edge > 0
     env = make_agent_env('point3d_8', shipped)
     assert env.unwrapped.observe_reachable
     plain = make_agent_env('point3d_8', AgentConfig())

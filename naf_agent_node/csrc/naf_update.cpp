@@ -130,25 +130,26 @@ class UpdateKernel {
     one_ = at::ones({1});
   }
 
-  // One update on the replay rows idx (and the pair rows bc_idx, if any). Returns
-  // {TD loss, mean q, non-finite flag, forward model's fit (nan without it)}. Nothing is
-  // changed when the flag is set or the loss or q is not finite.
-  std::vector<double> update(const Tensor& idx, const std::optional<Tensor>& bc_idx, double lr) {
+  // One update on the replay rows idx (and the pair rows bc_idx and the edge excitations
+  // edge, if any). Returns {TD loss, mean q, non-finite flag, forward model's fit (nan
+  // without it)}. Nothing is changed when the flag is set or the loss or q is not finite.
+  std::vector<double> update(const Tensor& idx, const std::optional<Tensor>& bc_idx,
+                             const std::optional<Tensor>& edge, double lr) {
     c10::AutoGradMode no_grad(false);
     TL grads;
     Tensor loss, q, model_fit;
-    gradients_(idx, bc_idx, grads, loss, q, model_fit);
+    gradients_(idx, bc_idx, edge, grads, loss, q, model_fit);
     return apply_grads_(grads, loss, q, model_fit, lr);
   }
 
   // The loss gradients alone (parameters() order), the TD loss, q and the forward model's fit
   // (undefined without pairs): for tests against autograd. Changes nothing.
   std::tuple<TL, Tensor, Tensor, std::optional<Tensor>> gradients(
-      const Tensor& idx, const std::optional<Tensor>& bc_idx) {
+      const Tensor& idx, const std::optional<Tensor>& bc_idx, const std::optional<Tensor>& edge) {
     c10::AutoGradMode no_grad(false);
     TL grads;
     Tensor loss, q, model_fit;
-    gradients_(idx, bc_idx, grads, loss, q, model_fit);
+    gradients_(idx, bc_idx, edge, grads, loss, q, model_fit);
     std::optional<Tensor> fit;
     if (model_fit.defined()) fit = model_fit;
     return {grads, loss, q, fit};
@@ -162,11 +163,12 @@ class UpdateKernel {
   // ~60 us each way here (the woken thread is first scheduled on the waker's core). Between
   // updates the worker spins for up to kSpin, then sleeps on the condition variable (a
   // trainer that stops, checkpoints or evaluates does not keep a core busy).
-  void start(const Tensor& idx, const std::optional<Tensor>& bc_idx, double lr) {
+  void start(const Tensor& idx, const std::optional<Tensor>& bc_idx,
+             const std::optional<Tensor>& edge, double lr) {
     if (state_.load(std::memory_order_acquire) != kIdle)
       throw std::runtime_error("naf kernel: an update is already in flight");
     if (!worker_.joinable()) worker_ = std::thread([this] { loop_(); });
-    job_ = Job{idx, bc_idx, lr};
+    job_ = Job{idx, bc_idx, edge, lr};
     state_.store(kPosted, std::memory_order_release);
     std::lock_guard<std::mutex> lk(mu_);  // wake the worker if it went to sleep
     if (sleeping_) cv_.notify_one();
@@ -197,7 +199,7 @@ class UpdateKernel {
  private:
   struct Job {
     Tensor idx;
-    std::optional<Tensor> bc_idx;
+    std::optional<Tensor> bc_idx, edge;
     double lr;
   };
   enum : int { kIdle = 0, kPosted = 1, kDone = 2 };
@@ -235,7 +237,7 @@ class UpdateKernel {
       std::vector<double> r;
       std::exception_ptr err;
       try {
-        r = update(job_->idx, job_->bc_idx, job_->lr);
+        r = update(job_->idx, job_->bc_idx, job_->edge, job_->lr);
       } catch (...) {
         err = std::current_exception();
       }
@@ -247,8 +249,9 @@ class UpdateKernel {
 
   // The update's forward and hand-written backward (objective.py's terms): gradients in
   // parameters() order, the TD loss, q, the forward model's fit (undefined without pairs).
-  void gradients_(const Tensor& idx, const std::optional<Tensor>& bc_idx, TL& grads, Tensor& loss,
-                  Tensor& q, Tensor& model_fit) {
+  void gradients_(const Tensor& idx, const std::optional<Tensor>& bc_idx,
+                  const std::optional<Tensor>& edge, TL& grads, Tensor& loss, Tensor& q,
+                  Tensor& model_fit) {
     const int64_t d = d_, n = n_;
     Tensor b = buffer_.index_select(0, idx);
     Tensor s = b.narrow(1, 0, d);
@@ -259,10 +262,18 @@ class UpdateKernel {
     const int64_t bsz = s.size(0);
     std::optional<Tensor> bc;
     if (bc_idx.has_value()) bc = bc_buffer_.index_select(0, *bc_idx);
+    const int64_t nb = bc ? bc->size(0) : 0;
+    // the edge targets f(a_edge), through the frozen forward model (with pairs and the model)
+    Tensor s_edge;
+    if (bc && edge.has_value() && hindsight_model_ > 0) s_edge = mlp(*edge, f_w_, f_b_, nullptr);
+    const int64_t ne = s_edge.defined() ? s_edge.size(0) : 0;
 
-    // ---- forward: mu on the batch (+ the pair rows), V | L on the batch
+    // ---- forward: mu on the batch (+ the pair rows, + the edge targets), V | L on the batch
     TL hm, hv;
-    Tensor out_mu = mlp(bc ? at::cat({s, bc->narrow(1, 0, d)}, 0) : s, mu_w_, mu_b_, &hm);
+    TL mu_in{s};
+    if (bc) mu_in.push_back(bc->narrow(1, 0, d));
+    if (ne) mu_in.push_back(s_edge);
+    Tensor out_mu = mlp(mu_in.size() > 1 ? at::cat(mu_in, 0) : s, mu_w_, mu_b_, &hm);
     Tensor out_vl = mlp(s, vl_w_, vl_b_, &hv);
     // ---- head: Q = V - 1/2 ||L^T (a - mu)||^2
     Tensor mu_all = at::sigmoid(out_mu * mu_slope_);
@@ -316,22 +327,27 @@ class UpdateKernel {
     Tensor dout_mu = d_mu_pre;
     TL model_grads = f_zero_;  // no pair batch yet: the forward model stands still
     if (bc) {  // the pair rows (mu only): hindsight_bc, hindsight_model
-      Tensor mu_bc = mu_all.narrow(0, bsz, mu_all.size(0) - bsz);
-      const int64_t nb = mu_bc.size(0);
+      Tensor mu_bc = mu_all.narrow(0, bsz, nb);
       Tensor s_bc = bc->narrow(1, 0, d), a_bc = bc->narrow(1, d, n);
       Tensor dmu_dz_bc = dmu_dz_all.narrow(0, bsz, nb);
-      Tensor d_bc;
+      Tensor d_bc, d_edge;
       if (hindsight_bc_ > 0) {  // d/dz of hindsight_bc * mean ||mu - a||^2
         d_bc = mu_bc - a_bc;
         d_bc.mul_(dmu_dz_bc).mul_(2.0 * hindsight_bc_ / nb);
       }
-      if (hindsight_model_ > 0) {  // the distal teacher on the pairs' mu and the batch's
-        Tensor d_mu = model_grads_(a_bc, s_bc, TL{mu_bc, mu}, TL{s_bc, s}, model_grads, model_fit);
-        d_mu_pre.add_(d_mu.narrow(0, nb, d_mu.size(0) - nb).mul_(dmu_dz));
+      if (hindsight_model_ > 0) {  // the distal teacher on the pairs' mu, the batch's, the edge's
+        TL mus{mu_bc, mu}, targets{s_bc, s};
+        if (ne) {
+          mus.push_back(mu_all.narrow(0, bsz + nb, ne));
+          targets.push_back(s_edge);
+        }
+        Tensor d_mu = model_grads_(a_bc, s_bc, mus, targets, model_grads, model_fit);
+        d_mu_pre.add_(d_mu.narrow(0, nb, bsz).mul_(dmu_dz));
         Tensor d_mu_model = d_mu.narrow(0, 0, nb).mul_(dmu_dz_bc);
         d_bc = d_bc.defined() ? d_bc.add_(d_mu_model) : d_mu_model;
+        if (ne) d_edge = d_mu.narrow(0, nb + bsz, ne).mul_(dmu_dz_all.narrow(0, bsz + nb, ne));
       }
-      dout_mu = at::cat({d_mu_pre, d_bc}, 0);
+      dout_mu = ne ? at::cat({d_mu_pre, d_bc, d_edge}, 0) : at::cat({d_mu_pre, d_bc}, 0);
     }
     // ---- MLP backward, in parameters() order
     TL gw_mu, gb_mu, gw_vl, gb_vl;
@@ -419,10 +435,13 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   py::class_<UpdateKernel>(m, "UpdateKernel")
       .def(py::init<const py::dict&, TL, TL, TL, Tensor, std::vector<int64_t>,
                     std::vector<int64_t>, TL, TL, Tensor, Tensor, TL>())
-      .def("update", &UpdateKernel::update, py::arg("idx"), py::arg("bc_idx"), py::arg("lr"),
+      .def("update", &UpdateKernel::update, py::arg("idx"), py::arg("bc_idx"), py::arg("edge"),
+           py::arg("lr"),
            py::call_guard<py::gil_scoped_release>())
-      .def("start", &UpdateKernel::start, py::arg("idx"), py::arg("bc_idx"), py::arg("lr"))
+      .def("start", &UpdateKernel::start, py::arg("idx"), py::arg("bc_idx"), py::arg("edge"),
+           py::arg("lr"))
       .def("gradients", &UpdateKernel::gradients, py::arg("idx"), py::arg("bc_idx"),
+           py::arg("edge"),
            py::call_guard<py::gil_scoped_release>())
       .def("wait", &UpdateKernel::wait, py::call_guard<py::gil_scoped_release>());
 }
