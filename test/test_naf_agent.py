@@ -357,6 +357,16 @@ def _plant(a):
     return _G @ a + _C
 
 
+def _plant_episode(agent, rng, pairs: int):
+    """20 steps of the linear plant, the first `pairs` of them also staged as pairs."""
+    for i in range(20):
+        a = rng.uniform(0.2, 0.8, 3)
+        agent.observe(_plant(a), a, 5.0, _plant(a), True)
+        if i < pairs:
+            agent.observe_achieved(_plant(a), a)
+    agent.end_episode()
+
+
 @pytest.mark.parametrize('backward', ['autograd', 'cpp'])
 def test_updates_before_the_pair_ring_holds_a_batch_leave_the_forward_model_alone(backward):
     """The pair ring fills at episode ends, and the ROS node can start updating before it
@@ -371,12 +381,7 @@ def test_updates_before_the_pair_ring_holds_a_batch_leave_the_forward_model_alon
     rng = np.random.default_rng(0)
 
     def episode(pairs):
-        for i in range(20):
-            a = rng.uniform(0.2, 0.8, 3)
-            ag.observe(_plant(a), a, 5.0, _plant(a), True)
-            if i < pairs:
-                ag.observe_achieved(_plant(a), a)
-        ag.end_episode()
+        _plant_episode(ag, rng, pairs)
 
     def weights(ws):
         return [w.detach().clone() for w in ws]
@@ -404,15 +409,9 @@ def test_the_distal_teachers_edge_excitations(tmp_path):
     ag = NAFAgent(2, 3, cfg, seed=0, obs_low=[-0.1, -0.1], obs_high=[0.1, 0.1])
     plain = NAFAgent(2, 3, dataclasses.replace(cfg, hindsight_model_edge=0), seed=0,
                      obs_low=[-0.1, -0.1], obs_high=[0.1, 0.1])
-    def episode(pairs):
-        rng = np.random.default_rng(pairs)
+    def episode(pairs):   # the same steps for both agents
         for agent in (ag, plain):
-            for i in range(20):
-                a = rng.uniform(0.2, 0.8, 3)
-                agent.observe(_plant(a), a, 5.0, _plant(a), True)
-                if i < pairs:
-                    agent.observe_achieved(_plant(a), a)
-            agent.end_episode()
+            _plant_episode(agent, np.random.default_rng(pairs), pairs)
     episode(pairs=8)
     assert ag._sample()[2] is None is plain._sample()[2]  # 8 pairs < batch: no pair batch
     episode(pairs=20)
