@@ -32,10 +32,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     import torch
     from muscle_sim_node.domain import domain_for
-    from muscle_sim_node.layout import BEYOND_SCALE
     from muscle_sim_node.static_opt import StaticOptimizationController
     from naf_agent_node.agent import NAFAgent
     from naf_agent_node.envutil import make_agent_env
+    from naf_agent_node.evaluation import beyond_targets
     agent = NAFAgent.load(args.checkpoint)
     if not agent.net.model_weights:
         print(f'{args.checkpoint}: the agent has no forward model (hindsight_model: 0)',
@@ -44,8 +44,6 @@ def main(argv=None) -> int:
     env = make_agent_env(args.env, agent.config)
     layout = env.unwrapped.layout
     dom, static = domain_for(layout), StaticOptimizationController(layout)
-    space = env.observation_space
-    box = (np.asarray(space.low[:3], np.float64), np.asarray(space.high[:3], np.float64))
     half = 1.0 / agent._obs_inv_half
 
     def model(a):   # f(a) in the env's units
@@ -53,12 +51,10 @@ def main(argv=None) -> int:
             z = agent.net.model_forward(torch.tensor(agent.unit_action(a), dtype=torch.float32)[None])
         return (z[0].numpy() * half + agent._obs_centre)[:3]
 
-    rng, seed = np.random.default_rng(20_000), 20_000      # evaluation.out_of_domain_test's
     rows = []
     np.set_printoptions(precision=3, suppress=True)
-    for ep in range(args.episodes):
-        target, _, _ = dom.sample_beyond(rng, box, BEYOND_SCALE)
-        obs, info = env.reset(seed=seed + ep, options={'target': target.tolist()})
+    for ep, (reset_seed, target, _, _) in enumerate(beyond_targets(env, dom, args.episodes)):
+        obs, info = env.reset(seed=reset_seed, options={'target': target.tolist()})
         c = env.unwrapped.task.reachable_target
         a_star = static.solve(c).excitation
         mu = agent.act(obs, explore=False)

@@ -245,11 +245,8 @@ class NAFAgent:
         idx, pair_idx = self.replay.sample(self._srng, c.batch_size)
         edge = None
         if pair_idx is not None and c.hindsight_model > 0 and c.hindsight_model_edge > 0:
-            shape = (c.hindsight_model_edge, self.act_dim)
-            a = self._srng.random(shape)
-            at_bound = self._srng.random(shape) < c.hindsight_model_edge_bound
-            a = np.where(at_bound, (self._srng.random(shape) < 0.5).astype(np.float64), a)
-            edge = torch.from_numpy(a.astype(np.float32))
+            edge = objective.edge_excitations(self._srng, c.hindsight_model_edge, self.act_dim,
+                                              c.hindsight_model_edge_bound)
         return idx, pair_idx, edge
 
     def _autograd_update(self, idx, pair_idx, edge) -> dict:

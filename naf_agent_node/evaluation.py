@@ -202,6 +202,20 @@ def evaluate_agent(agent, env, episodes: int = 500, seed: int = 10_000, keep_tra
                         distance_key=distance_key)
 
 
+def beyond_targets(env, domain, episodes: int, seed: int = 20_000, scale: tuple | None = None):
+    """The out-of-domain test's targets for `env` (see out_of_domain_test): per episode its
+    reset seed, the target, and whether the observation box capped it or its direction was
+    redrawn. Raises ValueError (from MotionDomain.sample_beyond) when no target fits."""
+    from muscle_sim_node.layout import BEYOND_SCALE
+    rng = np.random.default_rng(seed)
+    space = getattr(env, 'observation_space', None)
+    box = None if space is None or not hasattr(space, 'low') or space.shape[0] < 3 else \
+        (np.asarray(space.low[:3], np.float64), np.asarray(space.high[:3], np.float64))
+    for ep in range(episodes):
+        target, cap, again = domain.sample_beyond(rng, box, scale or BEYOND_SCALE)
+        yield seed + ep, target, cap, again
+
+
 def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple | None = None,
                        seed: int = 20_000) -> dict:
     """The paper's unseen-scenario test: targets outside the reachable domain.
@@ -218,22 +232,18 @@ def out_of_domain_test(env, policy: Callable, episodes: int = 50, scale: tuple |
     if layout is None:
         return {'skipped': 'the env has no layout, hence no motion domain (muscle_sim_node.domain)'}
     from muscle_sim_node.domain import domain_for
-    from muscle_sim_node.layout import BEYOND_SCALE
-    dom, scale = domain_for(layout), scale or BEYOND_SCALE
-    rng = np.random.default_rng(seed)
-    space = getattr(env, 'observation_space', None)
-    box = None if space is None or not hasattr(space, 'low') or space.shape[0] < 3 else \
-        (np.asarray(space.low[:3], np.float64), np.asarray(space.high[:3], np.float64))
+    dom = domain_for(layout)
+    targets = beyond_targets(env, dom, episodes, seed, scale)
     gaps, dists, floor = [], [], []
     capped = redrawn = 0
-    for ep in range(episodes):
+    for _ in range(episodes):
         try:
-            target, cap, again = dom.sample_beyond(rng, box, scale)
+            reset_seed, target, cap, again = next(targets)
         except ValueError as e:
             return {'skipped': str(e)}
         capped, redrawn = capped + cap, redrawn + again
         try:
-            obs, info = env.reset(seed=seed + ep, options={'target': target.tolist()})
+            obs, info = env.reset(seed=reset_seed, options={'target': target.tolist()})
         except TypeError:
             return {'skipped': 'env.reset does not accept options={"target": ...}'}
         # an env that observes the reachable point (observe_reachable) shows it, not the target

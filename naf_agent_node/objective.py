@@ -58,6 +58,17 @@ def logistic(z: torch.Tensor, cfg: AgentConfig) -> torch.Tensor:
     return torch.sigmoid(z * cfg.mu_slope)
 
 
+def edge_excitations(rng: np.random.Generator, count: int, act_dim: int, bound: float
+                     ) -> torch.Tensor:
+    """The teacher's edge excitations a_e (term 3), in [0, 1]: each component at 0 or 1 (even
+    odds) with probability `bound`, else uniform in between."""
+    shape = (count, act_dim)
+    a = rng.random(shape)
+    at_bound = rng.random(shape) < bound
+    a = np.where(at_bound, (rng.random(shape) < 0.5).astype(np.float64), a)
+    return torch.from_numpy(a.astype(np.float32))
+
+
 def q_value(net: NAFNet, s: torch.Tensor, a_unit: torch.Tensor, cfg: AgentConfig
             ) -> tuple[torch.Tensor, torch.Tensor]:
     """(Q(s, a), mu(s)) with a and mu in the normalised action box [0, 1]."""
