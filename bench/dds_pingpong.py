@@ -19,11 +19,16 @@ from muscle_naf.ros_common import STREAM_QOS
 rclpy.init()
 node = Node('pong')
 pub = node.create_publisher(Float32MultiArray, 'pong', STREAM_QOS)
-node.create_subscription(Float32MultiArray, 'ping', pub.publish, STREAM_QOS)
-try:
-    rclpy.spin(node)
-except KeyboardInterrupt:
-    pass
+stop = []
+def echo(msg):
+    if msg.data:
+        pub.publish(msg)
+    else:   # the empty message: the ping is done
+        stop.append(True)
+node.create_subscription(Float32MultiArray, 'ping', echo, STREAM_QOS)
+while not stop:
+    rclpy.spin_once(node, timeout_sec=0.5)
+node.destroy_node()
 rclpy.try_shutdown()
 '''
 
@@ -55,8 +60,12 @@ def measure(round_trips: int) -> dict:
             rclpy.spin_once(node, timeout_sec=1.0)
         lat.append(time.perf_counter() - t)
     total = time.perf_counter() - t0
-    pong.send_signal(2)
-    pong.wait(timeout=10)
+    pub.publish(Float32MultiArray())   # stops the pong
+    try:
+        pong.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        pong.kill()
+        pong.wait()
     rclpy.try_shutdown()
     lat = np.array(lat) * 1000
     return {'round_trips_per_s': round_trips / total, 'median_ms': float(np.median(lat)),

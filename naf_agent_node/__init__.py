@@ -10,6 +10,7 @@
   - optimiser.py   masked fused Adam, the non-finite guard (NonFiniteError)
   - curriculum.py  the d_thres curriculum
   - checkpoints.py atomic save, validated load, rotation, fallback (CheckpointError)
+  - agent_state.py what a checkpoint holds, and its restore into an agent
   - kernel.py      the C++ update of backward: cpp (csrc/naf_update.cpp): build, bind
   - config.py      AgentConfig, load_agent_config (config/agent.yaml, config/agent_paper.yaml)
   - episode.py     the episode driver shared by the trainer and the agent node

@@ -9,7 +9,7 @@ ROS-free, PyTorch, CPU.
 | OU noise, sigma and lr schedules | ``exploration.py`` |
 | masked, guarded fused Adam | ``optimiser.py`` |
 | the d_thres curriculum | ``curriculum.py`` |
-| checkpoint files | ``checkpoints.py`` |
+| checkpoint files, what they hold | ``checkpoints.py``, ``agent_state.py`` |
 | the C++ update (``backward: cpp``) | ``kernel.py``, ``csrc/naf_update.cpp`` |
 
 The agent scales observations (the observation box to [-1, 1]) and actions (the env's box to
@@ -21,7 +21,6 @@ line.
 """
 from __future__ import annotations
 
-import json
 import pathlib
 import threading
 import warnings
@@ -29,7 +28,7 @@ import warnings
 import numpy as np
 import torch
 
-from . import checkpoints, exploration, kernel, objective
+from . import agent_state, checkpoints, exploration, kernel, objective
 from .checkpoints import CheckpointError
 from .config import AgentConfig, ConfigError
 from .curriculum import ThresholdCurriculum
@@ -378,45 +377,8 @@ class NAFAgent:
 
     # -------------------------------------------------------------- checkpoints
     def state_dict(self, include_buffer: bool | None = None) -> dict:
-        self._settle()
-        inc = self.config.checkpoint_buffer if include_buffer is None else include_buffer
-        streams = sorted(self.noise.states)
-        noise = torch.tensor(np.stack([self.noise.states[i] for i in streams])) \
-            if streams else torch.zeros(0, self.act_dim, dtype=torch.float64)
-        bounds = {k: torch.from_numpy(v.copy()) if v is not None else torch.zeros(0)
-                  for k, v in (('obs_low', self.obs_low), ('obs_high', self.obs_high))}
-        st = {
-            'format': checkpoints.FORMAT,
-            'version': checkpoints.VERSION,
-            'obs_dim': self.obs_dim,
-            'act_dim': self.act_dim,
-            'seed': self.seed,
-            'action_low': torch.from_numpy(self.action_low.copy()),
-            'action_high': torch.from_numpy(self.action_high.copy()),
-            **bounds,
-            # the scaling the networks were trained with (restored as is by load: a resumed
-            # run keeps it even when the config's obs_normalize changed)
-            'obs_centre': torch.from_numpy(self._obs_centre.copy()),
-            'obs_inv_half': torch.from_numpy(self._obs_inv_half.copy()),
-            'config_json': self.config.to_json(),
-            'net': self.net.state_dict(),
-            'target': self.target.state_dict(),
-            'optim': self.optim.state_dict(),
-            'counters': {'total_steps': self.total_steps, 'episodes': self.episodes,
-                         'updates': self.updates},
-            'noise_streams': streams,
-            'noise': noise,
-            'np_rng_json': json.dumps(self._rng.bit_generator.state),
-            'sample_rng_json': json.dumps(self._srng.bit_generator.state),
-            'curriculum_json': json.dumps(self.curriculum.state()),
-            'buffer_size': self.replay.back.size if inc else 0,
-            'buffer_pos': self.replay.back.pos if inc else 0,
-        }
-        if inc:
-            st['buffer'], _ = self.replay.back.state()
-            if self.replay.back_pairs.size:
-                st['bc_buffer'], st['bc_buffer_pos'] = self.replay.back_pairs.state()
-        return st
+        """Everything a checkpoint holds (agent_state.capture)."""
+        return agent_state.capture(self, include_buffer)
 
     def save(self, path, before_replace=None) -> pathlib.Path:
         """Atomic write (checkpoints.save_atomic; before_replace: see there)."""
@@ -447,66 +409,7 @@ class NAFAgent:
         self._load_state_dict(checkpoints.read_checkpoint(path), path)
 
     def _load_state_dict(self, st: dict, path):
-        self._settle()
-        if (int(st['obs_dim']), int(st['act_dim'])) != (self.obs_dim, self.act_dim):
-            raise CheckpointError(f'{path}: checkpoint is for obs_dim={st["obs_dim"]}, '
-                                  f'act_dim={st["act_dim"]}; this agent has obs_dim='
-                                  f'{self.obs_dim}, act_dim={self.act_dim}')
-        try:
-            has_model = any(k.startswith('model_weights.') for k in st['net'])
-            if has_model != self.net.has_model:
-                raise CheckpointError(
-                    f'{path}: checkpoint does not fit this agent: it was saved '
-                    f'{"with" if has_model else "without"} the forward model of hindsight_model, '
-                    f'this agent has {"none" if has_model else "one"} (hindsight_model='
-                    f'{self.config.hindsight_model}); load it with its own config '
-                    f'(NAFAgent.load(path)) or set hindsight_model to match')
-            self.net.load_state_dict(st['net'])
-            self.target.load_state_dict(st['target'])
-            self.optim.load_state_dict(st['optim'])
-            if not self.net.block_structure_ok():
-                raise CheckpointError(f'{path}: network weights do not have this '
-                                      f'configuration\'s block structure (different config?)')
-            c = st['counters']
-            self.total_steps, self.episodes, self.updates = (int(c['total_steps']),
-                                                             int(c['episodes']), int(c['updates']))
-            if 'np_rng_json' in st:
-                self._rng.bit_generator.state = json.loads(st['np_rng_json'])
-            if 'sample_rng_json' in st:
-                self._srng.bit_generator.state = json.loads(st['sample_rng_json'])
-            self.replay.streams.clear()
-            self.noise.states.clear()
-            for k, sid in enumerate(st.get('noise_streams', [])):
-                self.noise.state(int(sid))[:] = st['noise'][k].numpy()
-            if 'curriculum_json' in st:
-                self.curriculum.load(json.loads(st['curriculum_json']))
-            centre, inv_half = st.get('obs_centre'), st.get('obs_inv_half')
-            if centre is None or inv_half is None or \
-                    tuple(centre.shape) != (self.obs_dim,) or \
-                    tuple(inv_half.shape) != (self.obs_dim,) or \
-                    not (bool(torch.isfinite(centre).all()) and
-                         bool(torch.isfinite(inv_half).all()) and bool((inv_half > 0).all())):
-                raise CheckpointError(f'{path}: observation scaling is missing or malformed')
-            self._obs_centre = centre.numpy().astype(np.float32).copy()
-            self._obs_inv_half = inv_half.numpy().astype(np.float32).copy()
-            self._landing_w_t = objective.landing_weight(self._obs_inv_half)
-            size = int(st.get('buffer_size', 0))
-            self.replay.back.restore(st.get('buffer') if size else None,
-                                     st.get('buffer_pos', 0), 'replay')
-            # pairs are restored when both sides use them (a checkpoint without them, or pairs
-            # turned on at resume, starts with an empty pair ring)
-            self.replay.back_pairs.restore(
-                st.get('bc_buffer') if self.replay.pairs_on else None,
-                st.get('bc_buffer_pos', 0), 'pair')
-        except CheckpointError:
-            raise
-        except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as e:
-            # torch's state_dict errors put the reason (e.g. a size mismatch) on line 2
-            first = ' '.join(x.strip() for x in str(e).strip().splitlines()[:2]) \
-                if str(e).strip() else type(e).__name__
-            raise CheckpointError(f'{path}: checkpoint does not fit this agent: {first[:300]}'
-                                  ) from None
-        self._bind()
+        agent_state.restore(self, st, path)
 
 
 __all__ = ['NAFAgent', 'NonFiniteError', 'CheckpointError', 'AgentConfig']
