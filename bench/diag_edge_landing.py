@@ -44,12 +44,10 @@ def main(argv=None) -> int:
     env = make_agent_env(args.env, agent.config)
     layout = env.unwrapped.layout
     dom, static = domain_for(layout), StaticOptimizationController(layout)
-    half = 1.0 / agent._obs_inv_half
-
     def model(a):   # f(a) in the env's units
         with torch.no_grad():
             z = agent.net.model_forward(torch.tensor(agent.unit_action(a), dtype=torch.float32)[None])
-        return (z[0].numpy() * half + agent._obs_centre)[:3]
+        return agent.observation_from_normalized(z[0].numpy())[:3]
 
     rows = []
     np.set_printoptions(precision=3, suppress=True)

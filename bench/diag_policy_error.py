@@ -136,7 +136,8 @@ def fit_distal(agent, seed, model_epochs, mu_epochs, lr=3e-4, hidden=(128, 128))
             opt.step()
             sched.step()
     f.requires_grad_(False)
-    half_mm = 1000.0 / agent._obs_inv_half[:d]
+    half_mm = 1000.0 * (agent.observation_from_normalized(np.ones(d)) -
+                        agent.observation_from_normalized(np.zeros(d)))
     with torch.no_grad():
         f_rmse = float(np.sqrt((((f(val[:, d:]) - val[:, :d]).numpy() * half_mm) ** 2).sum(1).mean()))
     mu = mlp_net(d, agent.config.hidden_mu, n)
@@ -156,7 +157,7 @@ def fit_distal(agent, seed, model_epochs, mu_epochs, lr=3e-4, hidden=(128, 128))
     def policy(obs):
         with torch.no_grad():
             z = torch.tensor(agent.normalize_obs(obs), dtype=torch.float32)
-            return agent.action_low + agent._scale * torch.sigmoid(m * mu(z[None]))[0].numpy()
+            return agent.action_from_unit(torch.sigmoid(m * mu(z[None]))[0].numpy())
     return policy, f_rmse
 
 
@@ -204,8 +205,8 @@ def pair_check(env, agent, n, seed=0, policy=None):
                          'saved with checkpoint_buffer=false)')
     task, d = env.unwrapped.task, agent.obs_dim
     pairs = pairs[np.random.default_rng(seed).integers(0, pairs.shape[0], n)].numpy()
-    targets = pairs[:, :d] / agent._obs_inv_half + agent._obs_centre
-    labels = pairs[:, d:] * agent._scale + agent.action_low
+    targets = agent.observation_from_normalized(pairs[:, :d])
+    labels = agent.action_from_unit(pairs[:, d:])
 
     def land(a, target):
         task.reset(np.asarray(target, dtype=np.float64))

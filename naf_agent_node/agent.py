@@ -116,9 +116,17 @@ class NAFAgent:
         """Observation(s) as the networks see them (float32)."""
         return (np.asarray(obs, dtype=np.float32) - self._obs_centre) * self._obs_inv_half
 
+    def observation_from_normalized(self, z) -> np.ndarray:
+        """normalize_obs's inverse: normalised observation(s) back in the env's units."""
+        return np.asarray(z, dtype=np.float32) / self._obs_inv_half + self._obs_centre
+
     def unit_action(self, action) -> np.ndarray:
         """An action in the env's box mapped to [0, 1] (mu's range)."""
         return (np.asarray(action, dtype=np.float64) - self.action_low) / self._scale
+
+    def action_from_unit(self, unit) -> np.ndarray:
+        """unit_action's inverse: [0, 1] back to the env's action box."""
+        return self.action_low + self._scale * np.asarray(unit, dtype=np.float64)
 
     # -------------------------------------------------------------- schedules
     @property

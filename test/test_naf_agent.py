@@ -221,6 +221,9 @@ def test_observation_scaling_maps_the_box_to_unit_range_and_survives_checkpoints
                   obs_high=hi)
     assert np.allclose(ag.normalize_obs([-0.1, 0.1, 7.0]), [-1.0, 1.0, 7.0])
     assert np.allclose(ag.normalize_obs([0.0, 0.05, 0.0]), [0.0, 0.5, 0.0])
+    # the inverses the diagnostics use
+    assert np.allclose(ag.observation_from_normalized([-1.0, 0.5, 7.0]), [-0.1, 0.05, 7.0])
+    assert np.allclose(ag.action_from_unit(ag.unit_action([0.2, 0.9])), [0.2, 0.9])
     # the networks see the scaled observation: mu(raw) == mu of an unscaled twin at scaled obs
     twin = NAFAgent(3, 2, AgentConfig(obs_normalize=False), seed=0, obs_low=lo, obs_high=hi)
     twin.net.load_state_dict(ag.net.state_dict())     # in place: mu's numpy views follow
