@@ -105,20 +105,24 @@ def test_parallel_axes_fast_path_equals_the_general_chain(arm):
         assert np.allclose(a.z, b.z)
 
 
+def assert_matches_finite_differences(paths, q, qd, eps=1e-6):
+    """evaluate()'s lengths, moment arms r = -dl/dq and lengthening speed dl/dq q_dot (and
+    velocity_state's speed) against lengths() and its central differences."""
+    fd = np.stack([(paths.lengths(q + eps * e) - paths.lengths(q - eps * e)) / (2 * eps)
+                   for e in np.eye(len(q))], 1)
+    length, speed, r, _, _ = paths.evaluate(q, qd)
+    assert np.allclose(length, paths.lengths(q)), q
+    assert np.allclose(-r, fd, atol=1e-8), q
+    assert np.allclose(speed, fd @ qd, atol=1e-8), q
+    assert np.allclose(paths.velocity_state(q, qd)[1], speed, atol=1e-12), q
+
+
 def test_moment_arms_and_lengthening_speed_match_finite_differences(arm):
     paths = PathSet(arm)
     rng = np.random.default_rng(3)
     for _ in range(5):
         q = rng.uniform(arm.limits[:, 0] + 0.05, arm.limits[:, 1] - 0.05)
-        qd = rng.normal(size=2)
-        eps = 1e-6
-        fd = np.stack([(paths.lengths(q + eps * e) - paths.lengths(q - eps * e)) / (2 * eps)
-                       for e in np.eye(2)], 1)
-        length, speed, r, _, _ = paths.evaluate(q, qd)
-        assert np.allclose(-r, fd, atol=1e-8)
-        assert np.allclose(speed, fd @ qd, atol=1e-8)
-        assert np.allclose(paths.velocity_state(q, qd)[1], speed, atol=1e-12)
-        assert np.allclose(length, paths.lengths(q))
+        assert_matches_finite_differences(paths, q, rng.normal(size=2))
 
 
 def test_point_forces_do_the_virtual_work_of_the_moment_arms(arm):
@@ -208,14 +212,7 @@ def test_wrap_moment_arms_and_speed_match_finite_differences():
     seen = set()
     for _ in range(40):
         q = rng.uniform(model.limits[:, 0] + 0.05, model.limits[:, 1] - 0.05)
-        qd = rng.normal(size=2)
-        eps = 1e-6
-        fd = np.stack([(paths.lengths(q + eps * e) - paths.lengths(q - eps * e)) / (2 * eps)
-                       for e in np.eye(2)], 1)
-        length, speed, r, _, _ = paths.evaluate(q, qd)
-        assert np.allclose(-r, fd, atol=1e-8), q
-        assert np.allclose(speed, fd @ qd, atol=1e-8)
-        assert np.allclose(paths.velocity_state(q, qd)[1], speed, atol=1e-12)
+        assert_matches_finite_differences(paths, q, rng.normal(size=2))
         seen.update((k, bool(c)) for k, c in enumerate(paths.contact(q)))
     assert seen == {(k, c) for k in range(3) for c in (True, False)}   # both states tested
 
