@@ -108,8 +108,13 @@ class NAFAgent:
                 ok = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
                 centre[ok] = 0.5 * (lo[ok] + hi[ok])
                 half[ok] = 0.5 * (hi[ok] - lo[ok])
-        self._obs_centre = centre.astype(np.float32)
-        self._obs_inv_half = (1.0 / half).astype(np.float32)
+        self._use_scaling(centre, 1.0 / half)
+
+    def _use_scaling(self, centre, inv_half):
+        """The observation scaling the networks see, and the distal teacher's landing weights
+        that follow from it (at construction, and as a checkpoint stored it)."""
+        self._obs_centre = np.asarray(centre, np.float32).copy()
+        self._obs_inv_half = np.asarray(inv_half, np.float32).copy()
         self._landing_w_t = objective.landing_weight(self._obs_inv_half)
 
     def normalize_obs(self, obs) -> np.ndarray:

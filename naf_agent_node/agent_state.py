@@ -7,7 +7,7 @@ import json
 import numpy as np
 import torch
 
-from . import checkpoints, objective
+from . import checkpoints
 from .checkpoints import CheckpointError
 
 
@@ -98,9 +98,7 @@ def restore(agent, st: dict, path):
                 not (bool(torch.isfinite(centre).all()) and
                      bool(torch.isfinite(inv_half).all()) and bool((inv_half > 0).all())):
             raise CheckpointError(f'{path}: observation scaling is missing or malformed')
-        agent._obs_centre = centre.numpy().astype(np.float32).copy()
-        agent._obs_inv_half = inv_half.numpy().astype(np.float32).copy()
-        agent._landing_w_t = objective.landing_weight(agent._obs_inv_half)
+        agent._use_scaling(centre.numpy(), inv_half.numpy())
         size = int(st.get('buffer_size', 0))
         agent.replay.back.restore(st.get('buffer') if size else None,
                                  st.get('buffer_pos', 0), 'replay')
