@@ -34,6 +34,7 @@ setup(
             'naf_agent_node = muscle_naf.agent_node:main',
             'episode_recorder = muscle_naf.recorder:main',
             'muscle_naf_bringup = muscle_naf.bringup:entry',
+            'muscle_naf_stack = muscle_naf.stack_process:main',
             'bag_replay = muscle_naf.bag_replay:main',
             'bag_report = muscle_naf.bag_report:main',
             'bag_recover = muscle_naf.bag_recover:main',

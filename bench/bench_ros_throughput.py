@@ -9,8 +9,11 @@ Prints, side by side on this machine:
   and the same without the pipeline, from scratch over --steps steps like the nodes;
 - the ROS path (muscle_naf_bringup train: simulator node(s) + agent node, lock-step), with
   the bringup's recorder and without (--no-record), as steps/s and as a share of the
-  in-process trainer; with the recorder, what it lost (its last log line).
---repeat runs the ROS rows that many times, interleaved, and reports each and the median.
+  in-process trainer; with the recorder, what it lost (its last log line); each as separate
+  processes and composed (--compose: the simulators and the agent in one muscle_naf_stack
+  process, the recorder apart).
+--repeat runs the in-process trainer and the ROS rows that many rounds, interleaved; each
+ROS run is compared with its own round's in-process trainer, and the median ratio reported.
 """
 import argparse
 import json
@@ -38,11 +41,13 @@ def in_process(env_id: str, steps: int, seed: int, pipeline: bool) -> float:
     return train_loop(env, agent, steps)[0]
 
 
-def through_ros(env_id: str, steps: int, sims: int, seed: int, record: bool) -> dict:
+def through_ros(env_id: str, steps: int, sims: int, seed: int, record: bool,
+                compose: bool) -> dict:
     with tempfile.TemporaryDirectory() as run:
         cmd = ['muscle_naf_bringup', 'train', '--env', env_id, '--steps', str(steps),
                '--num-sims', str(sims), '--eval-episodes', '0', '--quiet',
-               '--seed', str(seed), '--run-dir', run] + ([] if record else ['--no-record'])
+               '--seed', str(seed), '--run-dir', run] + ([] if record else ['--no-record']) \
+            + (['--compose'] if compose else [])
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
         if res.returncode != 0:
             raise SystemExit(f'bringup failed:\n{res.stdout}\n{res.stderr}')
@@ -72,32 +77,38 @@ def main():
     ping = dds_pingpong.measure(2000)
     print(f"DDS ping-pong limit: {ping['round_trips_per_s']:.0f} round trips/s "
           f"(median {ping['median_ms']:.2f} ms, p99 {ping['p99_ms']:.2f} ms)", flush=True)
-    base = in_process(a.env, a.steps, a.seed, pipeline=True)
-    seq = in_process(a.env, a.steps, a.seed, pipeline=False)
-    print(f'in-process trainer ({a.env}, {a.steps} steps): {base:.0f} steps/s; without the '
-          f'pipeline {seq:.0f}', flush=True)
-    rows = {}
+    rows, base_runs, seq_runs = {}, [], []
     for _ in range(a.repeat):
+        # the in-process trainer in every round: each ratio is against the nearest baseline
+        base = in_process(a.env, a.steps, a.seed, pipeline=True)
+        seq = in_process(a.env, a.steps, a.seed, pipeline=False)
+        base_runs.append(base)
+        seq_runs.append(seq)
+        print(f'in-process trainer ({a.env}, {a.steps} steps): {base:.0f} steps/s; without the '
+              f'pipeline {seq:.0f} ({seq / base:.2f} x)', flush=True)
         for k in a.sims:
-            for record in (True, False):
-                r = through_ros(a.env, a.steps, k, a.seed, record)
-                rows.setdefault(f'{k} sims, {"recording" if record else "no recorder"}',
-                                []).append(r)
-                print(f"ROS, {k} simulator node(s), {'recording' if record else 'no recorder'}:"
-                      f" {r['steps_per_s']:.0f} steps/s ({r['steps_per_s'] / base:.2f} x the "
+            for compose, record in ((False, True), (False, False), (True, True), (True, False)):
+                r = through_ros(a.env, a.steps, k, a.seed, record, compose)
+                r['x_in_process'] = r['steps_per_s'] / base
+                how = ('composed, ' if compose else '') + ('recording' if record else
+                                                           'no recorder')
+                rows.setdefault(f'{k} sims, {how}', []).append(r)
+                print(f"ROS, {k} simulator node(s), {how}:"
+                      f" {r['steps_per_s']:.0f} steps/s ({r['x_in_process']:.2f} x the "
                       f"in-process trainer), {r['steps']} steps in {r['wall_s']:.1f} s"
                       + (f"; recorder lost (steps, episodes) {r['recorder_lost_steps_episodes']}"
                          if record else ''), flush=True)
-    summary = {name: statistics.median(r['steps_per_s'] for r in runs)
+    summary = {name: statistics.median(r['x_in_process'] for r in runs)
                for name, runs in rows.items()}
-    print('median steps/s (x in-process trainer):', ', '.join(
-        f'{name}: {v:.0f} ({v / base:.2f})' for name, v in summary.items()), flush=True)
+    print(f'in-process trainer: {", ".join(f"{b:.0f}" for b in base_runs)} steps/s; median '
+          'x in-process trainer of its round:', ', '.join(
+              f'{name}: {v:.2f}' for name, v in summary.items()), flush=True)
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps({'args': {k: str(v) for k, v in vars(a).items()},
-                                     'ping': ping, 'in_process': base,
-                                     'in_process_sequential': seq, 'ros': rows,
-                                     'median': summary}, indent=2))
+                                     'ping': ping, 'in_process': base_runs,
+                                     'in_process_sequential': seq_runs, 'ros': rows,
+                                     'median_x_in_process': summary}, indent=2))
 
 
 if __name__ == '__main__':

@@ -41,6 +41,7 @@ ARGUMENTS = {  # launch argument: (default, description); `set` fills StackOptio
                      'config/agent_track.yaml for a tracking env)'),
     'set': ('', 'agent config overrides, whitespace-separated key=value items'),
     'run_dir': (_D.run_dir, 'run folder (default runs/<mode>_<env>_<time>)'),
+    'compose': (str(_D.compose).lower(), 'simulators and agent in one process (muscle_naf_stack)'),
 }
 
 
@@ -66,9 +67,11 @@ def stack_nodes(context):
     nodes = []
     for spec in stack.node_specs(opts, run):
         agent = spec.label == 'agent'
+        # the bringup's argv: no temporary files; a composed process gets its nodes' sections
+        where = {'arguments': spec.arguments()} if spec.members else {
+            'namespace': spec.namespace, 'ros_arguments': spec.parameter_args()}
         nodes.append(Node(
-            package='muscle_naf', executable=spec.executable, namespace=spec.namespace,
-            ros_arguments=spec.parameter_args(),  # the bringup's argv: no temporary files
+            package='muscle_naf', executable=spec.executable, **where,
             additional_env=stack.node_env(run), output='both' if agent else 'log',
             sigterm_timeout=str(stack.STOP_GRACE_S), respawn=not agent,
             respawn_max_retries=stack.MAX_RESTARTS, respawn_delay=1.0))

@@ -71,6 +71,10 @@ PARAMETERS = {  # name: (default, description, declare() options)
               'once with eval_episodes 0), stay up and serve track_trajectory goals '
               '(TrackTrajectory action, tracking simulators) until shutdown. Uses the '
               'single_threaded executor.', {}),
+    'overlap_update': (False, 'Run each update on the C++ update kernel\'s own thread while the '
+                       'executor goes on (a simulator in the same process: '
+                       'muscle_naf_stack); with the simulator in another process on two '
+                       'cores this is slower (docs/NODES.md).', {}),
     'progress_period': (5.0, 'Wall time (s) between progress log lines; 0 disables. Can be '
                         'set at run time.', {'low': 0.0, 'high': 3600.0, 'read_only': False}),
 }
@@ -82,8 +86,8 @@ EPISODE_COLUMNS = ['mode', 'namespace', 'episode', 'length', 'return', 'final_di
 
 class NafAgentNode(Node):
 
-    def __init__(self):
-        super().__init__('naf_agent_node')
+    def __init__(self, **node_options):
+        super().__init__('naf_agent_node', **node_options)
         p = {name: declare(self, name, default, text, **options)
              for name, (default, text, options) in PARAMETERS.items()}
         self.mode, self.checkpoint, self.seed = p['mode'], p['checkpoint'], p['seed']
@@ -91,6 +95,7 @@ class NafAgentNode(Node):
         self.sim_timeout, self.executor_kind = p['simulator_timeout'], p['executor']
         self.excitation_subscribers = p['excitation_subscribers']
         self.serve = p['serve']
+        self.overlap_update = p['overlap_update']
         if self.serve and self.executor_kind != 'single_threaded':
             # Jazzy's EventsExecutor does not resume the action's coroutine (a goal's result
             # never came in a probe); the classic executor does
@@ -317,9 +322,14 @@ class NafAgentNode(Node):
         elif out.kind == ACT:
             if self.train_clock is None:
                 self.train_clock = (time.monotonic(), self.agent.total_steps)
+            overlap = self.overlap_update and self.driver.learning
+            if overlap:     # started before the publish, which then runs while it runs
+                self.agent.update_end()     # the previous step's (act waited for it)
+                self.agent.update_begin()
             self.publish_excitation(s, fb, out.action)
             if self.driver.learning:
-                self.agent.update()  # overlaps with the simulator stepping on the action just sent
+                if not overlap:
+                    self.agent.update()  # overlaps with the simulator stepping on the action sent
                 interval = self.config.checkpoint_interval
                 if interval and self.agent.total_steps - self.last_checkpoint_step >= interval:
                     self.save_checkpoint('latest')

@@ -125,7 +125,7 @@ def stack_options(args) -> StackOptions:
                         record=not args.no_record, record_split=args.record_split,
                         episodes_per_bag=args.episodes_per_bag, checkpoint=args.checkpoint,
                         agent_config=args.agent_config, overrides=list(args.set),
-                        run_dir=args.run_dir)
+                        run_dir=args.run_dir, compose=args.compose)
 
 
 def check_args(args):
@@ -241,6 +241,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help='agent config override (repeatable)')
     ap.add_argument('--run-dir', default='', help='run folder (default runs/<mode>_<env>_<time>)')
     ap.add_argument('--no-record', action='store_true', help='do not start episode_recorder')
+    ap.add_argument('--compose', action='store_true',
+                    help='run the simulators and the agent in one process (muscle_naf_stack): '
+                         'faster on few cores; a simulator that dies then takes the agent along '
+                         '(restarted together)')
     ap.add_argument('--record-split', choices=stack.RECORD_SPLITS, default=DEFAULTS.record_split,
                     help=f'recorder bag split (default: {DEFAULTS.record_split}, see '
                          '--episodes-per-bag)')
@@ -280,7 +284,7 @@ def main(argv=None) -> int:
           f"{'' if args.network else ' (loopback only)'}, run folder {run_dir}")
 
     def start(spec, append=False):
-        return Process(spec.label, [executable(spec.executable), *spec.ros_args()], env,
+        return Process(spec.label, [executable(spec.executable), *spec.arguments()], env,
                        run_dir / 'logs', echo=spec.label == 'agent' and not args.quiet,
                        append=append)
 
@@ -304,8 +308,7 @@ def main(argv=None) -> int:
                 if args.mode == 'train' and (latest.is_file() or
                                              (run_dir / 'checkpoint_previous.pt').is_file()):
                     # falls back to the previous one
-                    resume = dataclasses.replace(agent_spec, parameters={
-                        **agent_spec.parameters, 'checkpoint': str(latest)})
+                    resume = agent_spec.with_agent_parameters(checkpoint=str(latest))
                 print(f'muscle_naf_bringup: agent exited with code {code}; restarting it '
                       f'({restarts["agent"]}/{args.max_restarts})'
                       + (f', resuming from {latest}' if resume is not agent_spec else ''),

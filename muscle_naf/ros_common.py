@@ -126,19 +126,31 @@ def run_node(make_node, name: str, finished, errors: tuple = (ValueError,), spin
     (a final checkpoint, say) and exit: code 0, or 2 with one line for errors (bad
     configuration). The signals only set a flag, checked between spins: an exception raised
     inside the C++ EventsExecutor surfaces as a pybind11 RuntimeError (exit 1, traceback)."""
+    run_nodes([make_node], name, lambda nodes: finished(nodes[0]), errors,
+              lambda nodes: nodes[0].executor_kind, spin_timeout)
+
+
+def run_nodes(makers, name: str, finished, errors: tuple, executor_kind, spin_timeout=0.1,
+              args=None):
+    """run_node for several nodes in one process and one executor (muscle_naf_stack): each
+    maker creates one node, in order; executor_kind(nodes) picks the executor; finished(nodes)
+    ends the spin; the nodes are shut down in reverse order. args: rclpy.init's (None: the
+    process's command line, whose ROS arguments then apply to every node)."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
     stop_requested = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, frame: stop_requested.append(signum))
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    node, code = None, 0
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    nodes, code = [], 0
     try:
-        node = make_node()
-        executor = make_executor(node.executor_kind)
-        executor.add_node(node)
-        while rclpy.ok() and not finished(node) and not stop_requested:
+        for make in makers:
+            nodes.append(make())
+        executor = make_executor(executor_kind(nodes))
+        for node in nodes:
+            executor.add_node(node)
+        while rclpy.ok() and not finished(nodes) and not stop_requested:
             executor.spin_once(timeout_sec=spin_timeout)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -150,7 +162,7 @@ def run_node(make_node, name: str, finished, errors: tuple = (ValueError,), spin
         # bringup's parent-death signal) must not abort the shutdown.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        if node is not None:
+        for node in reversed(nodes):
             node.shutdown()
             node.destroy_node()
         rclpy.try_shutdown()

@@ -50,8 +50,8 @@ from muscle_sim_node.trajectories import Trajectory, check_domain
 
 class MuscleSimNode(Node):
 
-    def __init__(self):
-        super().__init__('muscle_sim_node')
+    def __init__(self, **node_options):
+        super().__init__('muscle_sim_node', **node_options)
         env = declare(self, 'env', 'point2d_6',
                       'Layout: an environment id (config/layouts/<id>.yaml; <layout>_track: '
                       'tracking on that layout) or a layout YAML path; or a skeleton model: '
@@ -86,6 +86,11 @@ class MuscleSimNode(Node):
             'Readers of step_feedback (controller + recorders) to wait for, at most '
             f'{STARTUP_WAIT_S:g} s after start-up, before the first step: a recorder started '
             'with the stack then has the first episode whole. 0: do not wait.', low=0, high=100)
+        standard = declare(
+            self, 'standard_interfaces', True,
+            'Offer the standard simulation interfaces where simulation_interfaces is installed '
+            '(they need the classic executor; muscle_naf_stack, which spins the '
+            'EventsExecutor, turns them off).')
         self.realtime_factor = declare(self, 'realtime_factor', 1.0,
                                        'Realtime mode: simulated seconds per wall second.',
                                        low=0.001, high=1000.0)
@@ -164,7 +169,7 @@ class MuscleSimNode(Node):
         self.held_excitation = np.zeros(self.task.num_muscles)
         self.counts = {'steps': 0, 'episodes': 0, 'stale_or_duplicate': 0, 'republished': 0}
         # the standard simulation interfaces (play / pause / stop, stepping), where installed
-        self.standard = SimulationStandard(self)
+        self.standard = SimulationStandard(self, offered=standard)
 
         self.pub_layout.publish(self.layout_message())
         if self.mode == 'lockstep':

@@ -48,13 +48,17 @@ class _NextCycle:
 
 class SimulationStandard:
     """The standard interfaces on `node` (a MuscleSimNode), or none (always playing) where
-    simulation_interfaces is missing. The node asks admit_step() before each step."""
+    simulation_interfaces is missing or they are not `offered`. The node asks admit_step()
+    before each step."""
 
-    def __init__(self, node):
+    def __init__(self, node, offered: bool = True):
         self.node = node
         self.state = PLAYING
         self.held_for = None         # (episode, step) of a lock-step command held while paused
         self.goal_running = False
+        self.available = False
+        if not offered:
+            return
         try:
             import simulation_interfaces.action as action
             import simulation_interfaces.msg as msg
@@ -62,7 +66,6 @@ class SimulationStandard:
         except ImportError:
             node.get_logger().info('simulation_interfaces not found: the standard simulation '
                                    'services (get_simulator_features, ...) are not offered')
-            self.available = False
             return
         self.available = True
         self.msg, self.srv, self.action = msg, srv, action

@@ -40,16 +40,36 @@ class StackOptions:
     agent_config: str = ''         # '' = the installed config/agent.yaml
     overrides: list = dataclasses.field(default_factory=list)   # agent config key=value
     run_dir: str = ''              # '' = runs/<mode>_<env>_<time> below the working directory
+    compose: bool = False          # simulators + agent in one muscle_naf_stack process
+
+
+MEMBER_EXECUTABLES = ('muscle_sim_node', 'naf_agent_node')   # what muscle_naf_stack runs
 
 
 @dataclasses.dataclass(frozen=True)
 class NodeSpec:
-    """One process of the stack: executable of package muscle_naf and its ROS arguments."""
+    """One process of the stack: executable of package muscle_naf and its ROS arguments, or
+    (executable muscle_naf_stack) the nodes it runs in one process, as `members`."""
     label: str          # recorder<i>, sim<i>, agent (the bringup's log file <run>/logs/<label>.log)
     executable: str
     namespace: str = ''
     params_file: str = ''
     parameters: dict = dataclasses.field(default_factory=dict)
+    members: tuple = ()
+
+    def arguments(self) -> list:
+        """The process's arguments after its executable."""
+        if self.members:
+            return [a for m in self.members for a in ('--node', m.executable, *m.ros_args())]
+        return self.ros_args()
+
+    def with_agent_parameters(self, **values) -> 'NodeSpec':
+        """This spec with `values` added to the agent's parameters (a member's, composed)."""
+        if self.members:
+            return dataclasses.replace(self, members=tuple(
+                m.with_agent_parameters(**values) if m.executable == 'naf_agent_node' else m
+                for m in self.members))
+        return dataclasses.replace(self, parameters={**self.parameters, **values})
 
     def ros_args(self) -> list:
         """`--ros-args ...` as `ros2 run muscle_naf <executable>` takes them."""
@@ -180,7 +200,8 @@ def node_env(run: pathlib.Path) -> dict:
 
 
 def node_specs(opts: StackOptions, run: pathlib.Path) -> list:
-    """Recorders first (they miss nothing), then the simulators, the agent last."""
+    """Recorders first (they miss nothing), then the simulators, the agent last; composed,
+    the simulators and the agent are one muscle_naf_stack process, labelled 'agent'."""
     run = pathlib.Path(run)
     ns_list = namespaces(opts)
     specs = []
@@ -201,7 +222,12 @@ def node_specs(opts: StackOptions, run: pathlib.Path) -> list:
         agent['overrides'] = list(opts.overrides)
     if opts.checkpoint:
         agent['checkpoint'] = str(pathlib.Path(opts.checkpoint).resolve())
-    specs.append(NodeSpec('agent', 'naf_agent_node', parameters=agent))
+    agent_spec = NodeSpec('agent', 'naf_agent_node', parameters=agent)
+    if opts.compose:
+        sims = tuple(s for s in specs if s.executable == 'muscle_sim_node')
+        specs = [s for s in specs if s not in sims]
+        agent_spec = NodeSpec('agent', 'muscle_naf_stack', members=(*sims, agent_spec))
+    specs.append(agent_spec)
     return specs
 
 

@@ -126,10 +126,11 @@ def test_evaluate_mode_loads_checkpoint_and_reports(two_sim_run, tmp_path):
     assert 'RMSE' in res.stdout
 
 
-def test_bringup_ctrl_c_saves_a_checkpoint(tmp_path):
+@pytest.mark.parametrize('compose', [[], ['--compose']], ids=['separate', 'composed'])
+def test_bringup_ctrl_c_saves_a_checkpoint(tmp_path, compose):
     from naf_agent_node.agent import NAFAgent
     proc = subprocess.Popen([executable('muscle_naf_bringup'), 'train', '--env', 'point2d_6', '--steps', '1000000',
-                             '--no-record', '--run-dir', str(tmp_path)], env=ros_env(),
+                             '--no-record', '--run-dir', str(tmp_path), *compose], env=ros_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         wait_for(lambda: (tmp_path / 'episodes_train.csv').is_file()
@@ -195,6 +196,38 @@ def test_bringup_groups_episodes_into_bags_by_default_and_loses_nothing(two_sim_
             if conn.topic.endswith('episode_summary'):
                 summaries.append(reader.deserialize(raw, conn.msgtype).episode)
     assert len(summaries) >= 12 and len(set(summaries)) == len(summaries)
+
+
+def test_composed_stack_plays_the_same_episodes_as_separate_nodes(tmp_path):
+    """--compose (the simulator and the agent in one muscle_naf_stack process, each update on
+    the kernel's thread) changes the scheduling only: the lock-step exchange and what is
+    learned are the same, so a seeded run plays the same episodes, step for step, and the
+    recorder (its own process either way) loses nothing."""
+    rows = {}
+    for how in ('separate', 'composed'):
+        run = tmp_path / how
+        res = bringup('train', '--env', 'point2d_6', '--steps', '1500', '--eval-episodes', '20',
+                      '--run-dir', str(run), '--seed', '4', '--set', 'warmup_steps=100',
+                      *(['--compose'] if how == 'composed' else []))
+        assert res.returncode == 0, res.stdout + res.stderr
+        log = (run / 'logs' / 'recorder0.log').read_text()
+        assert 'step_feedback lost: 0 steps, 0 whole episodes' in log, log[-2000:]
+        stats = json.loads((run / 'training.json').read_text())
+        rows[how] = read_csv_rows(run / 'episodes_train.csv'), stats['steps'], stats['updates']
+    assert len(rows['composed'][0]) > 20 and rows['composed'][0][-1][0] == 'evaluate'
+    assert rows['composed'] == rows['separate']
+
+
+def test_composed_stack_refuses_a_bad_layout_with_one_line(tmp_path):
+    res = subprocess.run([executable('muscle_naf_stack'), '--node', 'muscle_sim_node', '--ros-args',
+                          '-p', f'env:={tmp_path / "missing.yaml"}', '--node', 'naf_agent_node'],
+                         env=ros_env(), capture_output=True, text=True, timeout=60)
+    lines = [x for x in res.stdout.splitlines() if x.startswith('muscle_naf_stack:')]
+    assert res.returncode == 2 and len(lines) == 1 and 'missing.yaml' in lines[0], res.stdout
+    res = subprocess.run([executable('muscle_naf_stack'), '--node', 'episode_recorder'],
+                         env=ros_env(), capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and 'expected one of muscle_sim_node, naf_agent_node' in \
+        res.stdout, res.stdout
 
 
 def test_short_seeded_training_over_dds_beats_random_policy(tmp_path):

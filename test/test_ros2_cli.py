@@ -32,7 +32,7 @@ pytestmark = pytest.mark.skipif(
            'made by ../shared/tools/ros2-cli-setup.sh; tools/test.sh does that when it can)')
 
 EXECUTABLES = {'muscle_sim_node', 'naf_agent_node', 'episode_recorder', 'muscle_naf_bringup',
-               'bag_replay', 'bag_report', 'bag_recover'}
+               'bag_replay', 'bag_report', 'bag_recover', 'muscle_naf_stack'}
 SIM_PARAMS = ROOT / 'config' / 'point2d_6.yaml'
 
 
@@ -270,10 +270,12 @@ def launch(env, *args):
     return Group(['ros2', 'launch', 'muscle_naf', 'train.launch.py', *args], env)
 
 
+@pytest.mark.parametrize('compose', ['false', 'true'])
 def test_launch_exits_by_itself_after_the_evaluation_and_groups_bags_like_the_bringup(
-        env, tmp_path):
+        env, tmp_path, compose):
     run = tmp_path / 'run'
-    g = launch(env, 'env:=point2d_6', 'train_steps:=2000', 'eval_episodes:=30', f'run_dir:={run}')
+    g = launch(env, 'env:=point2d_6', 'train_steps:=2000', 'eval_episodes:=30', f'run_dir:={run}',
+               f'compose:={compose}')
     try:
         evaluated, _ = g.wait_line(r'EVALUATION n=30 ', 300)
         g.proc.wait(timeout=60)
@@ -383,7 +385,12 @@ def test_launch_refuses_a_bad_configuration_before_starting_any_node(env, tmp_pa
 
 def effective(argv):
     """What a node gets from its command line: (executable, namespace, parameters merged from
-    the params files, then the -p values)."""
+    the params files, then the -p values). A composed process (muscle_naf_stack): its
+    executable, '/', and {'nodes': what each `--node` section's node gets}."""
+    if '--node' in argv:
+        starts = [i for i, a in enumerate(argv) if a == '--node'] + [len(argv)]
+        return pathlib.Path(argv[0]).name, '/', {'nodes': [
+            effective(argv[i + 1:j]) for i, j in zip(starts, starts[1:])]}
     values, namespace = {}, '/'
     for flag, value in zip(argv, argv[1:]):
         if flag == '--params-file':
@@ -436,7 +443,9 @@ def launch_nodes(arguments):
             argv = [perform_substitutions(context, part) for part in action.cmd
                     if not any(isinstance(s, LocalSubstitution) for s in part)]
             name, _, values = effective(argv)
-            seen.append((name, action.expanded_node_namespace, values))
+            namespace = action.expanded_node_namespace   # none given (a composed process): '/'
+            seen.append((name, '/' if namespace == Node.UNSPECIFIED_NODE_NAMESPACE else namespace,
+                         values))
     return seen
 
 
@@ -467,6 +476,20 @@ def test_launch_file_and_bringup_start_the_same_nodes_with_the_same_parameters(
     assert from_launch == from_bringup
     assert len(from_launch) == (1 if '--no-record' in cli else 2) * \
         (2 if '--num-sims' in cli else 1) + 1
+
+
+def test_launch_file_and_bringup_compose_the_same_nodes(tmp_path, monkeypatch):
+    cli = ['train', '--compose', '--num-sims', '2', '--steps', '999', '--run-dir',
+           str(tmp_path / 'run')]
+    arguments = {'compose': 'true', 'num_sims': '2', 'train_steps': '999',
+                 'run_dir': str(tmp_path / 'run')}
+    from_bringup, from_launch = bringup_nodes(monkeypatch, cli), launch_nodes(arguments)
+    assert from_launch == from_bringup
+    *recorders, (exe, _, composed) = from_launch
+    assert [r[0] for r in recorders] == ['episode_recorder'] * 2 and exe == 'muscle_naf_stack'
+    assert [(n[0], n[1]) for n in composed['nodes']] == [
+        ('muscle_sim_node', '/env_0'), ('muscle_sim_node', '/env_1'), ('naf_agent_node', '/')]
+    assert composed['nodes'][2][2]['train_steps'] == 999
 
 
 def test_launch_and_bringup_default_to_the_same_run_folder(tmp_path, monkeypatch):
