@@ -16,6 +16,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from ros_helpers import ROOT, ros_env, stop, wait_for
 
@@ -413,13 +414,15 @@ def test_recorder_killed_in_a_bringup_run_is_restarted_and_finished_bags_stay_re
           f'({lost}), {len(readable) - len(closed)} bags recorded after the restart')
 
 
-def test_agent_killed_in_a_bringup_run_is_restarted_from_its_checkpoint(tmp_path):
+@pytest.mark.parametrize('compose', [[], ['--compose']], ids=['separate', 'composed'])
+def test_agent_killed_in_a_bringup_run_is_restarted_from_its_checkpoint(tmp_path, compose):
+    """Composed, the process killed holds the simulator too: both come back in one process."""
     from naf_agent_node.checkpoints import read_checkpoint
     run = tmp_path / 'run'
     proc = subprocess.Popen([executable('muscle_naf_bringup'), 'train', '--env', 'point2d_6',
                              '--steps', '1200', '--eval-episodes', '0', '--run-dir', str(run),
                              '--quiet', '--no-record', '--set', 'warmup_steps=50',
-                             '--set', 'checkpoint_interval=200'], env=ros_env(),
+                             '--set', 'checkpoint_interval=200', *compose], env=ros_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     out = ''
     try:
