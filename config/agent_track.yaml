@@ -31,7 +31,8 @@ replay:
   buffer_capacity: 100000
   episode_buffer_capacity: 5000
 exploration:
-  ou_theta: 0.35
+  ou_theta: 0.7             # noise correlated over ~14 control periods (0.35: ~29): a lower
+                            # error on each of four seeds (docs/TRACKING.md)
   ou_sigma_start: 0.35
   ou_sigma_end: 0.02
   ou_anneal_steps: 100000

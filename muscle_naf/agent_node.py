@@ -379,6 +379,7 @@ class NafAgentNode(Node):
         (self.run_dir / 'training.json').write_text(json.dumps(stats, indent=2))
 
     def finish_training(self):
+        self.agent.update_end()     # the last overlapped update (overlap_update), if any
         self.write_training_stats()
         path = self.save_checkpoint('final')
         self.get_logger().info(f'training done at {self.agent.total_steps} steps; saved {path}')
