@@ -43,9 +43,6 @@ class StackOptions:
     compose: bool = False          # simulators + agent in one muscle_naf_stack process
 
 
-MEMBER_EXECUTABLES = ('muscle_sim_node', 'naf_agent_node')   # what muscle_naf_stack runs
-
-
 @dataclasses.dataclass(frozen=True)
 class NodeSpec:
     """One process of the stack: executable of package muscle_naf and its ROS arguments, or

@@ -19,22 +19,20 @@ from __future__ import annotations
 
 import sys
 
+MEMBER_EXECUTABLES = ('muscle_sim_node', 'naf_agent_node')
 USAGE = ('usage: muscle_naf_stack --node muscle_sim_node [ARGS] ... --node naf_agent_node '
          '[ARGS]  (at most one agent)')
 
 
 def parse(argv: list) -> list:
     """[(executable, its arguments)] of the `--node` sections; ValueError says what is wrong."""
-    from muscle_naf.stack import MEMBER_EXECUTABLES
     if not argv or argv[0] != '--node':
         raise ValueError(USAGE)
-    sections, current = [], None
+    sections = []
     for arg in argv:
         if arg == '--node':
-            current = None
-            sections.append(current)
-            continue
-        if sections[-1] is None:
+            sections.append(None)
+        elif sections[-1] is None:
             if arg not in MEMBER_EXECUTABLES:
                 raise ValueError(f"--node {arg}: expected one of {', '.join(MEMBER_EXECUTABLES)}")
             sections[-1] = (arg, [])
